@@ -1,0 +1,5 @@
+"""``python -m tdmpc2`` -> the command line."""
+
+from .cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,263 @@
+"""The TD-MPC2 agent: acting (MPPI or the policy prior) and one gradient update (paper §3; spec §2.5-2.8)."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from . import math as tmath
+from .config import Config, discount_for
+from .envs.spec import EnvSpec
+from .planner import MPPI
+from .scale import RunningScale
+from .world_model import WorldModel
+
+
+@dataclass
+class Batch:
+    """A batch of sub-trajectories, time-major.
+
+    obs: (H+1, B, *obs_shape); action: (H, B, A); reward: (H, B, 1); terminated: (H, B, 1) in {0, 1};
+    task: (B,) task ids or None.
+    """
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    terminated: torch.Tensor
+    task: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> Batch:
+        move = lambda x: None if x is None else x.to(device, non_blocking=True)
+        return Batch(move(self.obs), move(self.action), move(self.reward), move(self.terminated), move(self.task))
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device={name} was requested but CUDA is not available; use device=auto or device=cpu")
+    return dev
+
+
+def is_episodic(cfg: Config, spec: EnvSpec) -> bool:
+    """episodic=None means: on where the task can terminate (the reference defaults to false everywhere)."""
+    return spec.can_terminate if cfg.episodic is None else bool(cfg.episodic)
+
+
+class TDMPC2:
+    """TD-MPC2 agent.
+
+    Args:
+        cfg: configuration (model size already applied by ``parse_overrides``).
+        spec: environment facts from ``make_env``.
+        device: torch device; default from ``cfg.device``.
+    """
+
+    def __init__(self, cfg: Config, spec: EnvSpec, device: torch.device | None = None) -> None:
+        self.cfg, self.spec = cfg, spec
+        self.device = device or resolve_device(cfg.device)
+        self.episodic = is_episodic(cfg, spec)
+        self.model = WorldModel(
+            cfg, spec.obs_shape, spec.action_dim,
+            action_dims=list(spec.action_dims) if spec.multitask else None, episodic=self.episodic,
+        ).to(self.device)
+        self.model.eval()
+        capturable = self.device.type == "cuda" and cfg.compile
+        self.optim = torch.optim.Adam(
+            self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, capturable=capturable
+        )
+        self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable)
+        self.scale = RunningScale(cfg.tau).to(self.device)
+        self.planner = MPPI(cfg, spec.action_dim)
+        if spec.multitask:
+            self.discount: torch.Tensor | float = torch.tensor(
+                [discount_for(cfg, L) for L in spec.episode_lengths], device=self.device
+            )
+        else:
+            self.discount = discount_for(cfg, spec.episode_length)
+        H = cfg.horizon
+        self._rho = cfg.rho ** torch.arange(H + 1, device=self.device, dtype=torch.float32)  # (H+1,)
+        self._prev_mean = torch.zeros(H, 1, spec.action_dim, device=self.device)
+        self._autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.dtype == "bfloat16"
+            else contextlib.nullcontext()
+        )
+        self._update_fn = self._update
+        self._plan_fn = self.planner.plan
+        if cfg.compile:
+            self._update_fn = torch.compile(self._update, mode="reduce-overhead" if self.device.type == "cuda"
+                                            else None)
+            self._plan_fn = torch.compile(self.planner.plan)
+
+    # -- acting ----------------------------------------------------------------------------------------------
+    def _task_discount(self, task: torch.Tensor | None, n_dims: int) -> torch.Tensor | float:
+        if isinstance(self.discount, torch.Tensor) and task is not None:
+            return self.discount[task].view(-1, *([1] * (n_dims - 1)))
+        return self.discount
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, t0: torch.Tensor | bool, eval_mode: bool = False, task: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Select actions for a batch of observations.
+
+        Args:
+            obs: (N, *obs_shape) observations (any device). t0: (N,) bool or a bool, first step of the episode.
+            eval_mode: no exploration noise (MPPI) / the policy mean (mpc=false).
+            task: (N,) task ids (multitask) or None.
+        Returns:
+            (N, A) actions in [-1, 1] on the CPU.
+        """
+        obs = obs.to(self.device, non_blocking=True)
+        n = obs.shape[0]
+        if task is not None:
+            task = task.to(self.device)
+        t0 = torch.as_tensor(t0, device=self.device).expand(n) if not isinstance(t0, torch.Tensor) \
+            else t0.to(self.device)
+        with self._autocast:
+            z = self.model.encode(obs, task)
+            if self.cfg.mpc:
+                if self._prev_mean.shape[1] != n:
+                    self._prev_mean = torch.zeros(self.cfg.horizon, n, self.spec.action_dim, device=self.device)
+                noise_free = eval_mode and not self.cfg.eval_noise
+                action, self._prev_mean = self._plan_fn(
+                    self.model, z, self._prev_mean, t0, self._task_discount(task, 3), task, noise_free
+                )
+            else:
+                action, info = self.model.pi(z, task)
+                if eval_mode:
+                    action = info["mean"]
+        return action.float().cpu()
+
+    # -- learning --------------------------------------------------------------------------------------------
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One world-model and policy update on a batch; returns detached metric tensors (no host sync)."""
+        batch = batch.to(self.device)
+        if self.device.type == "cuda" and self.cfg.compile:
+            torch.compiler.cudagraph_mark_step_begin()
+        return self._update_fn(batch.obs, batch.action, batch.reward, batch.terminated, batch.task)
+
+    def _update(
+        self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor, terminated: torch.Tensor,
+        task: torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        cfg, model = self.cfg, self.model
+        H = cfg.horizon
+        K, vmin, vmax = cfg.num_bins, cfg.vmin, cfg.vmax
+        rho = self._rho[:H]
+        discount = self._task_discount(task, 2)
+
+        # TD targets: online encoder, sampled policy action, min of two random target Qs (spec §2.5.1).
+        with torch.no_grad(), self._autocast:
+            next_z = model.encode(obs[1:], task)
+            next_a, _ = model.pi(next_z, task)
+            # (1 - terminated) at every horizon step (upstream issue #62: not only the last one).
+            td_targets = reward + discount * (1 - terminated) * model.q_value(
+                next_z, next_a, task, reduce="min", target=True
+            ).float()
+
+        model.train()
+        with self._autocast:
+            z = model.encode(obs[0], task)
+            zs = [z]
+            consistency = torch.zeros((), device=self.device)
+            for t in range(H):
+                z = model.next(z, action[t], task)
+                consistency = consistency + rho[t] * F.mse_loss(z.float(), next_z[t].float())
+                zs.append(z)
+            zs_t = torch.stack(zs)  # (H+1, B, L)
+            _zs = zs_t[:-1]
+            qs = model.q_logits(_zs, action, task)  # (Q, H, B, K)
+            reward_logits = model.reward_logits(_zs, action, task)  # (H, B, K)
+            term_logits = model.termination_logits(zs_t[1:], task) if self.episodic else None
+
+        # Losses weighted by rho^t and divided by H (not by sum rho^t), spec §8.5.
+        reward_loss = (tmath.soft_ce(reward_logits, reward, K, vmin, vmax).mean(dim=(1, 2)) * rho).sum() / H
+        value_ce = tmath.soft_ce(qs, td_targets.unsqueeze(0).expand(qs.shape[0], -1, -1, -1), K, vmin, vmax)
+        value_loss = (value_ce.mean(dim=(2, 3)) * rho).sum() / (H * qs.shape[0])
+        consistency_loss = consistency / H
+        if term_logits is not None:
+            termination_loss = F.binary_cross_entropy_with_logits(term_logits.float(), terminated)
+        else:
+            termination_loss = torch.zeros((), device=self.device)
+        total_loss = (
+            cfg.consistency_coef * consistency_loss
+            + cfg.reward_coef * reward_loss
+            + cfg.termination_coef * termination_loss
+            + cfg.value_coef * value_loss
+        )
+        total_loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+        self.optim.step()
+        self.optim.zero_grad(set_to_none=True)
+
+        pi_metrics = self._update_pi(zs_t.detach(), task)
+        model.soft_update_target(cfg.tau)
+        model.eval()
+        metrics = {
+            "consistency_loss": consistency_loss.detach(),
+            "reward_loss": reward_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "termination_loss": termination_loss.detach(),
+            "total_loss": total_loss.detach(),
+            "grad_norm": grad_norm.detach(),
+            **pi_metrics,
+        }
+        if term_logits is not None:
+            pred = (torch.sigmoid(term_logits[-1].detach().float()) > 0.5).float()
+            true = terminated[-1]
+            tp = (pred * true).sum()
+            metrics["termination_rate"] = pred.mean()
+            metrics["termination_f1"] = 2 * tp / (pred.sum() + true.sum() + 1e-8)
+        return metrics
+
+    def _update_pi(self, zs: torch.Tensor, task: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Policy prior update (spec §2.5.7): maximise scaled Q (avg of two random Qs, weights detached, dropout on)
+        plus an entropy bonus, weighted by rho^t and averaged over the H+1 latents."""
+        cfg = self.cfg
+        with self._autocast:
+            action, info = self.model.pi(zs, task)
+            q = self.model.q_value(zs, action, task, reduce="avg", detach=True).float()
+        self.scale.update(q[0].detach())
+        q = self.scale(q)
+        per_step = -(cfg.entropy_coef * info["scaled_entropy"] + q).mean(dim=(1, 2))  # (H+1,)
+        pi_loss = (per_step * self._rho).mean()
+        pi_loss.backward()
+        pi_grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_net.parameters(), cfg.grad_clip_norm)
+        self.pi_optim.step()
+        self.pi_optim.zero_grad(set_to_none=True)
+        if self.model.multitask:
+            # Deviation from the reference (documented, spec §2.5): its policy loss leaves stale gradients in the
+            # task embedding that leak into the next world-model step. We drop them, as the paper-era code did.
+            self.model.task_emb.weight.grad = None
+        return {
+            "pi_loss": pi_loss.detach(),
+            "pi_grad_norm": pi_grad_norm.detach(),
+            "pi_entropy": info["entropy"].mean().detach(),
+            "pi_scaled_entropy": info["scaled_entropy"].mean().detach(),
+            "pi_scale": self.scale.value[0].detach(),
+        }
+
+    # -- state -----------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optim": self.optim.state_dict(),
+            "pi_optim": self.pi_optim.state_dict(),
+            "scale": self.scale.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict, strict: bool = True) -> None:
+        self.model.load_state_dict(state["model"], strict=strict)
+        if "optim" in state:
+            self.optim.load_state_dict(state["optim"])
+        if "pi_optim" in state:
+            self.pi_optim.load_state_dict(state["pi_optim"])
+        if "scale" in state:
+            self.scale.load_state_dict(state["scale"])

@@ -1,0 +1,142 @@
+"""Versioned, complete, atomically written checkpoints.
+
+A checkpoint is one ``torch.save`` file holding::
+
+    {"format": "tdmpc2", "version": 1, "config": {...}, "env_spec": {...},
+     "agent": {"model", "optim", "pi_optim", "scale"}, "trainer": {step, episode, ...},
+     "rng": {python, numpy, torch, cuda}, "buffer": {...} or None}
+
+Files are written to a temporary file in the same folder, flushed to disk and renamed over the target, so a
+crash at any moment leaves either the old or the new checkpoint, never a truncated one. Official checkpoints of
+nicklashansen/tdmpc2 (``{"model": state_dict}``) are recognised and converted (see ``convert.py``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "tdmpc2"
+VERSION = 1
+
+ARCH_KEYS = (
+    "obs", "num_enc_layers", "enc_dim", "num_channels", "mlp_dim", "latent_dim", "num_q", "num_bins",
+    "simnorm_dim", "model_size", "task",
+)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used with the current configuration; the message says what differs."""
+
+
+def atomic_save(obj: Any, path: str | Path) -> None:
+    """torch.save to ``path`` atomically (temp file + fsync + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(text: str, path: str | Path) -> None:
+    """Write a text file atomically (used for CSV logs that are rewritten)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def make_checkpoint(agent, trainer_state: dict, buffer=None) -> dict:
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": agent.cfg.to_dict(),
+        "env_spec": dataclasses.asdict(agent.spec),
+        "agent": agent.state_dict(),
+        "trainer": trainer_state,
+        "rng": rng_state(),
+        "buffer": buffer.state_dict() if buffer is not None else None,
+    }
+
+
+def load_file(path: str | Path) -> dict:
+    """Load a checkpoint file (ours or an official one, converted) onto the CPU."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {e}") from e
+    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
+        if ckpt.get("version", 0) > VERSION:
+            raise CheckpointError(
+                f"checkpoint {path} has format version {ckpt['version']}; this tdmpc2 reads up to {VERSION}: upgrade"
+            )
+        return ckpt
+    from .convert import convert_official
+
+    return {"format": FORMAT, "version": VERSION, "agent": {"model": convert_official(ckpt)}, "official": True}
+
+
+def check_compatible(ckpt: dict, cfg, model: torch.nn.Module) -> None:
+    """Raise CheckpointError listing config and tensor-shape differences between a checkpoint and a model."""
+    problems = []
+    saved_cfg = ckpt.get("config") or {}
+    for key in ARCH_KEYS:
+        if key in saved_cfg and saved_cfg[key] != getattr(cfg, key):
+            problems.append(f"{key}: checkpoint {saved_cfg[key]!r}, current {getattr(cfg, key)!r}")
+    state = ckpt["agent"]["model"]
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [
+        f"{k}: checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)}"
+        for k in sorted(set(own) & set(state))
+        if tuple(state[k].shape) != tuple(own[k].shape)
+    ]
+    if missing:
+        problems.append(f"missing in checkpoint: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
+    if unexpected:
+        problems.append(f"not in model: {', '.join(unexpected[:8])}{' ...' if len(unexpected) > 8 else ''}")
+    problems += shapes[:10]
+    if problems:
+        raise CheckpointError(
+            "checkpoint does not match the current configuration:\n  - " + "\n  - ".join(problems)
+            + "\nPass the task/model_size (and obs, episodic) the checkpoint was trained with."
+        )

@@ -1,0 +1,143 @@
+"""Command line: ``tdmpc2 <command> key=value ...`` with the reference's keys.
+
+Commands:
+    train      online training (``tdmpc2 train task=dog-run steps=7000000 model_size=5 seed=1``)
+    evaluate   evaluate a checkpoint (``tdmpc2 evaluate checkpoint=logs/.../models/final.pt``)
+    describe   architecture and parameter counts (``tdmpc2 describe task=mt80 model_size=5``)
+    bench      speed benchmark of planning and updates (``tdmpc2 bench task=cartpole-swingup model_size=1``)
+    tasks      list the task names
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Sequence
+
+from .config import Config, ConfigError, parse_overrides
+
+USAGE = __doc__
+
+
+def _describe(cfg: Config) -> str:
+    import torch
+
+    from . import tasks as T
+    from .envs import EnvSpec
+    from .world_model import WorldModel
+
+    if cfg.multitask:
+        facts = T.task_set_facts(cfg.task)
+        obs_shape, action_dim = (facts["obs_dim"],), facts["action_dim"]
+        action_dims = facts["action_dims"]
+        where = f"{len(facts['tasks'])} tasks, padded obs {obs_shape[0]}, padded action {action_dim}"
+    else:
+        try:
+            if cfg.obs == "rgb":
+                raise KeyError
+            obs_dim, action_dim = T.task_dims(cfg.task)
+            obs_shape = (obs_dim,)
+        except KeyError:
+            from .envs import make_env
+
+            env, spec = make_env(cfg)
+            env.close()
+            obs_shape, action_dim = spec.obs_shape, spec.action_dim
+        action_dims = None
+        where = f"obs {obs_shape}, action {action_dim}"
+    spec = EnvSpec(task=cfg.task, domain="", obs_shape=tuple(obs_shape), action_dim=action_dim, episode_length=1)
+    with torch.device("meta"):  # no memory is allocated, so even the 317M model describes instantly
+        model = WorldModel(cfg, spec.obs_shape, action_dim, action_dims=action_dims,
+                           episodic=bool(cfg.episodic))
+    lines = [f"TD-MPC2 world model for {cfg.task} ({where}); model_size={cfg.model_size or 5}, "
+             f"task_dim={model.task_dim}", "", repr(model), "", "learnable parameters:"]
+    for name, n in model.component_sizes().items():
+        lines.append(f"  {name:<12} {n:>14,}")
+    return "\n".join(lines)
+
+
+def _evaluate(args: list[str]) -> int:
+    from . import checkpoint as ckpt_io
+    from .agent import TDMPC2
+    from .envs import make_env
+    from .trainer import evaluate, set_seed
+
+    cli = parse_overrides(args)
+    if cli.checkpoint is None:
+        raise ConfigError("evaluate needs checkpoint=PATH")
+    ckpt = ckpt_io.load_file(cli.checkpoint)
+    given = {a.split("=", 1)[0].removeprefix("--") for a in args}
+    if "config" in ckpt:
+        saved = {k: v for k, v in ckpt["config"].items() if k in {f.name for f in dataclasses.fields(Config)}}
+        cfg = parse_overrides([], base=Config(**saved),
+                              **{k: getattr(cli, k) for k in given if k != "model_size"})
+    else:  # official checkpoint: the command line says what it is (task, model_size, ...)
+        cfg = cli
+    if cfg.multitask:
+        raise ConfigError(f"evaluating multitask sets ({cfg.task}) needs the multitask environments, which this "
+                          "version does not provide yet; evaluate single tasks")
+    set_seed(cfg.seed)
+    env, spec = make_env(cfg)
+    agent = TDMPC2(cfg, spec)
+    ckpt_io.check_compatible(ckpt, cfg, agent.model)
+    agent.model.load_state_dict(ckpt["agent"]["model"])
+    if "scale" in ckpt["agent"]:
+        agent.scale.load_state_dict(ckpt["agent"]["scale"])
+    video: list | None = [] if cfg.save_video else None
+    result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video)
+    print(f"{cfg.task}: reward {result['episode_reward']:.1f}, success {result['episode_success']:.2f}, "
+          f"length {result['episode_length']:.0f} ({cfg.eval_episodes} episodes)")
+    if video:
+        from .video import save_video
+
+        print("video:", save_video(video, cfg.run_dir / "videos" / f"{cfg.task}-eval.mp4"))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return 0
+    command, args = argv[0], argv[1:]
+    if "=" in command:  # `tdmpc2 task=...` means train, like the reference's train.py
+        command, args = "train", argv
+    from .checkpoint import CheckpointError
+    from .envs import MissingExtraError, UnknownTaskError
+
+    try:
+        if command == "train":
+            from .trainer import train
+
+            cfg = parse_overrides(args)
+            result = train(cfg)
+            print(f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}")
+            return 130 if result.interrupted else 0
+        if command in ("evaluate", "eval"):
+            return _evaluate(args)
+        if command == "describe":
+            print(_describe(parse_overrides(args)))
+            return 0
+        if command == "bench":
+            from .bench import main as bench_main
+
+            return bench_main(args)
+        if command == "tasks":
+            from .envs.registry import DOMAINS
+
+            for d in DOMAINS:
+                names = ", ".join(d.tasks) if d.tasks else ""
+                extra = f" (pip install 'tdmpc2[{d.extra}]')" if d.extra else ""
+                pattern = f" + {d.prefix}<name>" if d.prefix else ""
+                print(f"{d.name}{extra}: {names}{pattern}")
+            print("multitask sets: mt30, mt80")
+            return 0
+        print(f"unknown command {command!r}\n{USAGE}", file=sys.stderr)
+        return 2
+    except (ConfigError, UnknownTaskError, MissingExtraError, CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

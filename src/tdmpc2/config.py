@@ -1,0 +1,385 @@
+"""Configuration: one frozen, flat dataclass whose keys are those of the reference ``config.yaml``.
+
+The reference implementation (nicklashansen/tdmpc2) is driven by Hydra ``key=value`` overrides; we accept the same
+keys and values so that its command lines work unchanged (``tdmpc2 train task=dog-run steps=7000000 model_size=5``).
+Unlike the reference, the config is never mutated after parsing: facts about the environment come back from
+``make_env`` as an :class:`~tdmpc2.envs.EnvSpec`, and derived values (discount, seed steps, planning iterations,
+task embedding size) are computed by functions in this module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import re
+import types
+import typing
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "MODEL_SIZES",
+    "Config",
+    "ConfigError",
+    "discount_for",
+    "parse_overrides",
+    "planning_iterations",
+    "seed_steps_for",
+]
+
+
+class ConfigError(ValueError):
+    """A bad configuration key or value; the message says what would be valid."""
+
+
+# Paper, Table "Model configurations" (and spec §1.4). Keys override the architecture fields of Config.
+MODEL_SIZES: dict[int, dict[str, int]] = {
+    1: dict(enc_dim=256, mlp_dim=384, latent_dim=128, num_enc_layers=2, num_q=2),
+    5: dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
+    19: dict(enc_dim=1024, mlp_dim=1024, latent_dim=768, num_enc_layers=3, num_q=5),
+    48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
+    317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
+}
+
+# Keys the reference fills in at run time ("???" in its config.yaml). They are facts of the environment or of the
+# task set here, so setting them is an error with an explanation rather than a silent override.
+DERIVED_KEYS: dict[str, str] = {
+    "task_title": "derived from task",
+    "multitask": "derived from task (mt30/mt80 are multitask)",
+    "tasks": "derived from task",
+    "obs_shape": "read from the environment",
+    "action_dim": "read from the environment",
+    "episode_length": "read from the environment",
+    "obs_shapes": "read from the environments of the task set",
+    "action_dims": "read from the environments of the task set",
+    "episode_lengths": "read from the environments of the task set",
+    "bin_size": "derived as (vmax - vmin) / (num_bins - 1)",
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """All settings of a run. Defaults are the paper's hyperparameters (Table "TD-MPC2 hyperparameters") and the
+    reference config.yaml; keys marked *ours* are additions of this implementation."""
+
+    # environment
+    task: str = "dog-run"
+    obs: str = "state"
+    episodic: bool | None = None  # None: on where the task can terminate (ours); reference default false
+    num_envs: int = 1  # ours: vectorized collection
+
+    # evaluation
+    checkpoint: str | None = None
+    eval_episodes: int = 10
+    eval_freq: int = 50_000  # agent steps between evaluations (as in the reference; eval.csv logs frames too)
+
+    # training
+    steps: int = 10_000_000  # agent steps (environment frames = steps * action repeat)
+    batch_size: int = 256
+    reward_coef: float = 0.1
+    value_coef: float = 0.1
+    termination_coef: float = 1.0
+    consistency_coef: float = 20.0
+    rho: float = 0.5
+    lr: float = 3e-4
+    enc_lr_scale: float = 0.3
+    grad_clip_norm: float = 20.0
+    tau: float = 0.01
+    discount_denom: float = 5.0
+    discount_min: float = 0.95
+    discount_max: float = 0.995
+    buffer_size: int = 1_000_000
+    exp_name: str = "default"
+    data_dir: str | None = None
+    seed_steps: int | None = None  # None: max(1000, 5 * episode_length) agent steps (reference heuristic)
+
+    # planning
+    mpc: bool = True
+    iterations: int = 6
+    num_samples: int = 512
+    num_elites: int = 64
+    num_pi_trajs: int = 24
+    horizon: int = 3
+    min_std: float = 0.05
+    max_std: float = 2.0
+    temperature: float = 0.5
+
+    # actor
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    entropy_coef: float = 1e-4
+
+    # critic
+    num_bins: int = 101
+    vmin: float = -10.0
+    vmax: float = 10.0
+
+    # architecture
+    model_size: int | None = None  # one of MODEL_SIZES; None keeps the explicit keys below (= the 5M model)
+    num_enc_layers: int = 2
+    enc_dim: int = 256
+    num_channels: int = 32
+    mlp_dim: int = 512
+    latent_dim: int = 512
+    task_dim: int = 96
+    num_q: int = 5
+    dropout: float = 0.01
+    simnorm_dim: int = 8
+
+    # logging
+    wandb_project: str | None = None
+    wandb_entity: str | None = None
+    wandb_silent: bool = False
+    enable_wandb: bool = True  # wandb is used only when wandb_project is also set (the reference tries regardless)
+    save_csv: bool = True
+    save_video: bool = False  # reference true, but it only takes effect with wandb / evaluate; off for speed on CPU
+    save_agent: bool = True
+    tensorboard: bool = False  # ours
+    progress: bool = True  # ours: progress line with ETA
+    work_dir: str | None = None  # None: logs/<task>/<seed>/<exp_name> as in the reference
+
+    # run control (ours)
+    seed: int = 1
+    device: str = "auto"
+    compile: bool = False  # reference true (CUDA graphs); here a flag over the same code
+    dtype: str = "float32"  # compute dtype of the networks: float32 or bfloat16 (autocast, float32 master weights)
+    resume: bool = False
+    checkpoint_freq: int | None = None  # agent steps between checkpoints; None: eval_freq
+    save_buffer: bool = False  # include the replay buffer in checkpoints (needed for an exact resume)
+    buffer_sampling: str = "trajectory"  # reference: episode uniform, then start; "window": uniform over windows
+    eval_noise: bool = False  # reference evaluate.py quirk: exploration noise during evaluation
+
+    # derived values -------------------------------------------------------------------------------------------
+    @property
+    def multitask(self) -> bool:
+        return self.task in ("mt30", "mt80")
+
+    @property
+    def bin_size(self) -> float:
+        return (self.vmax - self.vmin) / (self.num_bins - 1)
+
+    @property
+    def task_title(self) -> str:
+        return self.task.upper() if self.multitask else self.task.replace("-", " ").title()
+
+    @property
+    def effective_task_dim(self) -> int:
+        """Task embedding size: 0 single-task; reference rule for multitask (spec §1.3)."""
+        if not self.multitask:
+            return 0
+        if self.task == "mt80" or self.model_size in (1, 317):
+            return 96
+        return 64
+
+    @property
+    def run_dir(self) -> Path:
+        if self.work_dir is not None:
+            return Path(self.work_dir)
+        return Path("logs") / self.task / str(self.seed) / self.exp_name
+
+    @property
+    def steps_per_checkpoint(self) -> int:
+        return self.checkpoint_freq if self.checkpoint_freq is not None else self.eval_freq
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> Config:
+        return dataclasses.replace(self, **changes)
+
+
+CHOICES: dict[str, tuple[Any, ...]] = {
+    "obs": ("state", "rgb"),
+    "model_size": (None, *MODEL_SIZES),
+    "dtype": ("float32", "bfloat16"),
+    "buffer_sampling": ("trajectory", "window"),
+}
+
+# (low, high, low_inclusive, high_inclusive) for numeric keys.
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "rho": (0.0, 1.0, False, True),
+    "tau": (0.0, 1.0, False, True),
+    "lr": (0.0, math.inf, False, False),
+    "enc_lr_scale": (0.0, math.inf, True, False),
+    "grad_clip_norm": (0.0, math.inf, False, False),
+    "discount_min": (0.0, 1.0, True, True),
+    "discount_max": (0.0, 1.0, True, True),
+    "discount_denom": (0.0, math.inf, False, False),
+    "dropout": (0.0, 1.0, True, False),
+    "temperature": (0.0, math.inf, False, False),
+    "min_std": (0.0, math.inf, False, False),
+    "max_std": (0.0, math.inf, False, False),
+    "entropy_coef": (0.0, math.inf, True, False),
+}
+POSITIVE_INTS = (
+    "eval_episodes", "eval_freq", "steps", "batch_size", "buffer_size", "iterations", "num_samples", "num_elites",
+    "horizon", "num_bins", "num_enc_layers", "enc_dim", "num_channels", "mlp_dim", "latent_dim", "task_dim",
+    "num_q", "simnorm_dim", "num_envs", "checkpoint_freq",
+)
+NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed")
+
+_ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")
+_NONE = {"none", "null", "???", "~", ""}
+_TRUE = {"true", "1", "yes", "on"}
+_FALSE = {"false", "0", "no", "off"}
+
+
+def _base_types(annotation: Any) -> tuple[type, ...]:
+    tp = eval(annotation, vars(typing)) if isinstance(annotation, str) else annotation  # noqa: S307
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        return tuple(t for t in typing.get_args(tp))
+    return (tp,)
+
+
+def _parse_number(text: str, want: type) -> int | float:
+    """Parse an int/float, accepting 1e6, 7_000_000 and a single binary operation such as 5*1000000
+    (the reference evaluates such expressions too, but with eval; we only do arithmetic)."""
+    match = _ARITH.match(text)
+    if match:
+        a, op, b = float(match[1]), match[2], float(match[3])
+        value = {"+": a + b, "-": a - b, "*": a * b, "/": a / b if b else math.nan}[op]
+    else:
+        value = float(text.replace("_", ""))
+    if want is int:
+        if not math.isfinite(value) or value != int(value):
+            raise ValueError(f"{text!r} is not an integer")
+        return int(value)
+    return value
+
+
+def _coerce(key: str, text: str, annotation: Any) -> Any:
+    allowed = _base_types(annotation)
+    low = text.strip().lower()
+    if type(None) in allowed and low in _NONE:
+        return None
+    for tp in allowed:
+        if tp is bool:
+            if low in _TRUE:
+                return True
+            if low in _FALSE:
+                return False
+            raise ConfigError(f"{key}={text!r}: expected a boolean (true or false)")
+        if tp in (int, float):
+            try:
+                return _parse_number(text, tp)
+            except ValueError:
+                kind = "an integer" if tp is int else "a number"
+                raise ConfigError(f"{key}={text!r}: expected {kind}") from None
+        if tp is str:
+            return text
+    raise ConfigError(f"{key}={text!r}: cannot parse")
+
+
+def _closest(key: str, candidates: list[str]) -> str:
+    close = difflib.get_close_matches(key, candidates, n=3, cutoff=0.5)
+    return f" Did you mean: {', '.join(close)}?" if close else ""
+
+
+def validate(cfg: Config) -> Config:
+    """Check ranges and cross-key constraints; raise ConfigError naming the allowed values."""
+    for key, allowed in CHOICES.items():
+        if getattr(cfg, key) not in allowed:
+            shown = ", ".join(str(a) for a in allowed if a is not None)
+            raise ConfigError(f"{key}={getattr(cfg, key)!r} is not allowed; choose one of: {shown}")
+    for key, (lo, hi, lo_inc, hi_inc) in RANGES.items():
+        v = getattr(cfg, key)
+        ok = (v >= lo if lo_inc else v > lo) and (v <= hi if hi_inc else v < hi)
+        if not ok:
+            interval = f"{'[' if lo_inc else '('}{lo}, {hi}{']' if hi_inc else ')'}"
+            raise ConfigError(f"{key}={v} is out of range; allowed: {interval}")
+    for key in POSITIVE_INTS:
+        v = getattr(cfg, key)
+        if v is not None and v < 1:
+            raise ConfigError(f"{key}={v} must be a positive integer (>= 1)")
+    for key in NONNEGATIVE_INTS:
+        v = getattr(cfg, key)
+        if v is not None and v < 0:
+            raise ConfigError(f"{key}={v} must be >= 0")
+    if cfg.num_bins < 2:
+        raise ConfigError(f"num_bins={cfg.num_bins} must be >= 2 (two-hot regression needs at least two bins)")
+    if cfg.vmin >= cfg.vmax:
+        raise ConfigError(f"vmin={cfg.vmin} must be smaller than vmax={cfg.vmax}")
+    if cfg.min_std > cfg.max_std:
+        raise ConfigError(f"min_std={cfg.min_std} must be <= max_std={cfg.max_std}")
+    if cfg.discount_min > cfg.discount_max:
+        raise ConfigError(f"discount_min={cfg.discount_min} must be <= discount_max={cfg.discount_max}")
+    if cfg.log_std_min >= cfg.log_std_max:
+        raise ConfigError(f"log_std_min={cfg.log_std_min} must be smaller than log_std_max={cfg.log_std_max}")
+    if cfg.num_pi_trajs >= cfg.num_samples:
+        raise ConfigError(f"num_pi_trajs={cfg.num_pi_trajs} must be smaller than num_samples={cfg.num_samples}")
+    if cfg.num_elites > cfg.num_samples:
+        raise ConfigError(f"num_elites={cfg.num_elites} must be <= num_samples={cfg.num_samples}")
+    if cfg.latent_dim % cfg.simnorm_dim:
+        raise ConfigError(
+            f"latent_dim={cfg.latent_dim} must be divisible by simnorm_dim={cfg.simnorm_dim} (SimNorm groups)"
+        )
+    if cfg.num_q < 2:
+        raise ConfigError(f"num_q={cfg.num_q} must be >= 2: TD targets use the minimum of two random Q-functions")
+    if cfg.obs == "rgb" and cfg.latent_dim != cfg.num_channels * 16:
+        raise ConfigError(
+            f"obs=rgb: the conv encoder outputs num_channels*4*4 = {cfg.num_channels * 16} features, so latent_dim "
+            f"must equal that (got latent_dim={cfg.latent_dim})"
+        )
+    if cfg.obs == "rgb" and cfg.multitask:
+        raise ConfigError("obs=rgb is not supported for multitask task sets (mt30/mt80): they are state-based")
+    dev = cfg.device
+    if not (dev in ("auto", "cpu", "cuda", "mps") or re.fullmatch(r"cuda:\d+", dev)):
+        raise ConfigError(f"device={dev!r} is not allowed; choose auto, cpu, cuda or cuda:N")
+    return cfg
+
+
+def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None = None, **kwargs: Any) -> Config:
+    """Build a Config from ``key=value`` strings (reference/Hydra style) and keyword overrides.
+
+    ``model_size`` fills the architecture keys from :data:`MODEL_SIZES`; keys given explicitly win over the preset
+    (the reference lets the preset win; we let the user's explicit choice win and say so here). For the
+    mt30 task set with model_size=19 the latent size is 512, as in the reference.
+    """
+    known = {f.name: f for f in fields(Config)}
+    values: dict[str, Any] = {}
+    for arg in args:
+        arg = arg.removeprefix("--").removeprefix("+")
+        if "=" not in arg:
+            raise ConfigError(f"expected key=value, got {arg!r}")
+        key, text = arg.split("=", 1)
+        key = key.strip()
+        if key in DERIVED_KEYS:
+            raise ConfigError(f"{key} cannot be set: it is {DERIVED_KEYS[key]}")
+        if key not in known:
+            raise ConfigError(f"unknown key {key!r}.{_closest(key, list(known))}")
+        values[key] = _coerce(key, text, known[key].type)
+    for key, value in kwargs.items():
+        if key not in known:
+            raise ConfigError(f"unknown key {key!r}.{_closest(key, list(known))}")
+        values[key] = value
+    base = base or Config()
+    size = values.get("model_size", base.model_size)
+    if size is not None and size in MODEL_SIZES:
+        preset = dict(MODEL_SIZES[size])
+        if values.get("task", base.task) == "mt30" and size == 19:
+            preset["latent_dim"] = 512
+        preset.update({k: v for k, v in values.items() if k in preset})
+        values = {**values, **preset}
+    return validate(dataclasses.replace(base, **values))
+
+
+def discount_for(cfg: Config, episode_length: int) -> float:
+    """Discount heuristic (paper §"Heuristics", spec §2.11): gamma = clip((L/5 - 1) / (L/5), 0.95, 0.995)
+    with L the episode length in agent steps (after action repeat): 500 -> 0.99, 100 -> 0.95."""
+    frac = episode_length / cfg.discount_denom
+    return float(min(max((frac - 1) / frac, cfg.discount_min), cfg.discount_max))
+
+
+def seed_steps_for(cfg: Config, episode_length: int) -> int:
+    """Random-action seed phase in agent steps: max(1000, 5 * episode_length) unless set explicitly."""
+    if cfg.seed_steps is not None:
+        return cfg.seed_steps
+    return max(1000, 5 * episode_length)
+
+
+def planning_iterations(cfg: Config, action_dim: int) -> int:
+    """MPPI iterations: +2 for high-dimensional action spaces (A >= 20), as in the reference."""
+    return cfg.iterations + 2 * int(action_dim >= 20)
+

@@ -1,0 +1,38 @@
+"""What the agent needs to know about an environment, returned by ``make_env`` instead of mutating the config."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Facts of a (possibly multitask) environment.
+
+    Attributes:
+        task: task name (e.g. ``cartpole-balance``, ``gym/Hopper-v5``, ``mt30``).
+        domain: registry domain that built it (``dmcontrol``, ``metaworld``, ``gym`` ...).
+        obs_shape: shape of one observation: (D,) for states, (9, 64, 64) for 3 stacked RGB frames.
+        action_dim: action dimension; actions given to the env are in [-1, 1]^A.
+        episode_length: maximum agent steps per episode (after action repeat); decides discount and seed steps.
+        action_repeat: simulator steps per agent step; environment frames = agent steps * action_repeat.
+        can_terminate: whether episodes can end by termination (not only by time limit).
+        has_success: whether ``info["success"]`` is meaningful (Meta-World, ManiSkill, MyoSuite).
+        tasks / action_dims / episode_lengths: per-task facts of a multitask set (empty for single tasks).
+    """
+
+    task: str
+    domain: str
+    obs_shape: tuple[int, ...]
+    action_dim: int
+    episode_length: int
+    action_repeat: int = 1
+    can_terminate: bool = False
+    has_success: bool = False
+    tasks: tuple[str, ...] = field(default_factory=tuple)
+    action_dims: tuple[int, ...] = field(default_factory=tuple)
+    episode_lengths: tuple[int, ...] = field(default_factory=tuple)
+
+    @property
+    def multitask(self) -> bool:
+        return len(self.tasks) > 1

@@ -1,0 +1,196 @@
+"""Network building blocks: NormedLinear, SimNorm, MLPs, the fused Q ensemble and the pixel encoder.
+
+Layer structure and initialization follow spec §2.1: NormedLinear = Linear -> Dropout (first hidden layer of the
+Q-functions only) -> LayerNorm -> activation (Mish, or SimNorm for latent outputs); every Linear is initialised
+with a (practically untruncated) N(0, 0.02^2) and zero bias.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class SimNorm(nn.Module):
+    """Simplicial normalization (paper Eq. 4): softmax within groups of ``dim`` features. (..., L) -> (..., L)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        x = x.view(*shape[:-1], -1, self.dim)
+        return F.softmax(x, dim=-1).view(shape)
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}"
+
+
+class NormedLinear(nn.Linear):
+    """Linear -> (Dropout) -> LayerNorm -> activation. Parameter names (weight, bias, ln.weight, ln.bias) match the
+    reference so that its checkpoints map one to one."""
+
+    def __init__(self, in_features: int, out_features: int, dropout: float = 0.0, act: nn.Module | None = None):
+        super().__init__(in_features, out_features)
+        self.ln = nn.LayerNorm(out_features)
+        self.act = act if act is not None else nn.Mish()
+        self.dropout = nn.Dropout(dropout) if dropout > 0 else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = super().forward(x)
+        if self.dropout is not None:
+            x = self.dropout(x)
+        return self.act(self.ln(x))
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0):
+    """Sequence of NormedLinear layers; the last layer is NormedLinear with ``act`` if given, else a plain Linear.
+    Dropout only after the first layer (spec §2.1)."""
+    dims = [in_dim, *hidden]
+    layers: list[nn.Module] = [
+        NormedLinear(dims[i], dims[i + 1], dropout=dropout * (i == 0)) for i in range(len(dims) - 1)
+    ]
+    layers.append(NormedLinear(dims[-1], out_dim, act=act) if act is not None else nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
+def weight_init(m: nn.Module) -> None:
+    """Reference init: Linear weights trunc_normal(std=0.02) with torch's absolute [-2, 2] bounds (i.e. ~100 sigma,
+    effectively untruncated, spec §8.2), zero bias; Embedding U(-0.02, 0.02)."""
+    if isinstance(m, nn.Linear):
+        nn.init.trunc_normal_(m.weight, std=0.02)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+    elif isinstance(m, nn.Embedding):
+        nn.init.uniform_(m.weight, -0.02, 0.02)
+    elif isinstance(m, EnsembleLinear):
+        m.reset_parameters()
+
+
+class EnsembleLinear(nn.Module):
+    """``num`` independent linear layers evaluated as one batched matmul, with optional per-member LayerNorm,
+    dropout (independent masks per member) and activation.
+
+    Parameters: weight (num, out, in), bias (num, out), ln.weight / ln.bias (num, out) when normed.
+    """
+
+    def __init__(self, num: int, in_features: int, out_features: int, normed: bool = True, dropout: float = 0.0):
+        super().__init__()
+        self.num, self.in_features, self.out_features = num, in_features, out_features
+        self.weight = nn.Parameter(torch.empty(num, out_features, in_features))
+        self.bias = nn.Parameter(torch.empty(num, out_features))
+        self.ln: nn.Module | None = None
+        if normed:
+            self.ln = nn.Module()
+            self.ln.weight = nn.Parameter(torch.ones(num, out_features))
+            self.ln.bias = nn.Parameter(torch.zeros(num, out_features))
+        self.dropout = dropout
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.trunc_normal_(self.weight, std=0.02)
+        nn.init.zeros_(self.bias)
+        if self.ln is not None:
+            nn.init.ones_(self.ln.weight)
+            nn.init.zeros_(self.ln.bias)
+
+    def forward(self, x: torch.Tensor, shared_input: bool, detach: bool = False) -> torch.Tensor:
+        """x: (N, in) when ``shared_input`` (same input for every member), else (num, N, in). Returns (num, N, out)."""
+        w, b = self.weight, self.bias
+        if detach:
+            w, b = w.detach(), b.detach()
+        if shared_input:
+            # One (N, in) @ (in, num*out) matmul instead of num small ones.
+            y = F.linear(x, w.reshape(-1, self.in_features), b.reshape(-1))
+            y = y.view(x.shape[0], self.num, self.out_features).transpose(0, 1)
+        else:
+            y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+        if self.ln is None:
+            return y
+        if self.dropout > 0:
+            y = F.dropout(y, self.dropout, self.training)
+        g, beta = self.ln.weight, self.ln.bias
+        if detach:
+            g, beta = g.detach(), beta.detach()
+        y = F.layer_norm(y, (self.out_features,)) * g.unsqueeze(1) + beta.unsqueeze(1)
+        return F.mish(y)
+
+    def extra_repr(self) -> str:
+        return f"num={self.num}, in={self.in_features}, out={self.out_features}, dropout={self.dropout}"
+
+
+class Ensemble(nn.Module):
+    """A fused ensemble of ``num`` MLPs with identical architecture (the Q-functions). Equivalent to evaluating
+    ``num`` separate ``mlp(in_dim, hidden, out_dim, dropout=dropout)`` networks (tested against a loop)."""
+
+    def __init__(self, num: int, in_dim: int, hidden: list[int], out_dim: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        dims = [in_dim, *hidden]
+        self.num = num
+        self.layers = nn.ModuleList(
+            [EnsembleLinear(num, dims[i], dims[i + 1], dropout=dropout * (i == 0)) for i in range(len(dims) - 1)]
+        )
+        self.layers.append(EnsembleLinear(num, dims[-1], out_dim, normed=False))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (..., in_dim) -> (num, ..., out_dim). ``detach`` evaluates with detached weights, so gradients reach
+        the input but not the ensemble (used by the policy loss)."""
+        lead = x.shape[:-1]
+        h = x.reshape(-1, x.shape[-1])
+        for i, layer in enumerate(self.layers):
+            h = layer(h, shared_input=i == 0, detach=detach)
+        return h.view(self.num, *lead, h.shape[-1])
+
+
+class ShiftAug(nn.Module):
+    """Random shifts of up to ``pad`` pixels with replicate padding (DrQ-style augmentation).
+
+    Implemented as an integer-offset crop of the padded image, which equals the bilinear grid-sample formulation
+    at integer shifts. Like the reference it is applied on every call, acting included (spec §8.16).
+    """
+
+    def __init__(self, pad: int = 3) -> None:
+        super().__init__()
+        self.pad = pad
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        x = F.pad(x.float(), (self.pad,) * 4, mode="replicate")
+        sx = torch.randint(0, 2 * self.pad + 1, (n,), device=x.device)
+        sy = torch.randint(0, 2 * self.pad + 1, (n,), device=x.device)
+        rows = (torch.arange(h, device=x.device).unsqueeze(0) + sy.unsqueeze(1)).view(n, 1, h, 1)
+        cols = (torch.arange(w, device=x.device).unsqueeze(0) + sx.unsqueeze(1)).view(n, 1, 1, w)
+        x = x.gather(2, rows.expand(n, c, h, x.shape[3]))
+        return x.gather(3, cols.expand(n, c, h, w))
+
+
+class PixelPreprocess(nn.Module):
+    """uint8 [0, 255] -> float [-0.5, 0.5]."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.float().div(255.0).sub(0.5)
+
+
+def conv_encoder(in_shape: tuple[int, ...], num_channels: int, simnorm_dim: int) -> nn.Sequential:
+    """Pixel encoder of the reference (spec §2.1): (C, 64, 64) uint8 -> (num_channels * 16,) SimNorm latent."""
+    if tuple(in_shape[-2:]) != (64, 64):
+        raise ValueError(f"the pixel encoder expects 64x64 images, got {tuple(in_shape)}")
+    c = num_channels
+    return nn.Sequential(
+        ShiftAug(),
+        PixelPreprocess(),
+        nn.Conv2d(in_shape[0], c, 7, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(c, c, 5, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(c, c, 3, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(c, c, 3, stride=1),
+        nn.Flatten(),
+        SimNorm(simnorm_dim),
+    )
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of learnable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+

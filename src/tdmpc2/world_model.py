@@ -1,0 +1,201 @@
+"""The implicit (decoder-free) world model of TD-MPC2 (paper Eq. 3; spec §2.1-2.4).
+
+Components: encoder h, latent dynamics d, reward R, (termination, episodic tasks only), policy prior p and an
+ensemble of Q-functions with an EMA target copy; in multitask runs a learnable task embedding (max-norm 1) is
+concatenated to the inputs of every component and padded action dimensions are masked.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Literal
+
+import torch
+from torch import nn
+
+from . import math as tmath
+from .config import Config
+from .nn import Ensemble, SimNorm, conv_encoder, count_parameters, mlp, weight_init
+
+
+class WorldModel(nn.Module):
+    """TD-MPC2 world model.
+
+    Args:
+        cfg: run configuration (architecture keys, num_bins, log-std range, model sizes already applied).
+        obs_shape: shape of one observation, e.g. (5,) for state or (9, 64, 64) for stacked RGB frames.
+        action_dim: action dimension A (the padded maximum in multitask runs).
+        action_dims: per-task true action dims (multitask only) used to build the action masks.
+        episodic: build the termination head.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        action_dims: list[int] | None = None,
+        episodic: bool = False,
+    ) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.obs_shape = tuple(obs_shape)
+        self.action_dim = action_dim
+        self.episodic = episodic
+        self.multitask = action_dims is not None
+        self.task_dim = cfg.effective_task_dim if self.multitask else 0
+        t, a, z, h = self.task_dim, action_dim, cfg.latent_dim, cfg.mlp_dim
+        if self.multitask:
+            self.task_emb = nn.Embedding(len(action_dims), t, max_norm=1)
+            masks = torch.zeros(len(action_dims), action_dim)
+            for i, dim in enumerate(action_dims):
+                masks[i, :dim] = 1.0
+            self.register_buffer("action_masks", masks)
+        if cfg.obs == "rgb":
+            self.encoder = conv_encoder(self.obs_shape, cfg.num_channels, cfg.simnorm_dim)
+        else:
+            enc_hidden = max(cfg.num_enc_layers - 1, 1) * [cfg.enc_dim]
+            self.encoder = mlp(self.obs_shape[0] + t, enc_hidden, z, act=SimNorm(cfg.simnorm_dim))
+        self.dynamics = mlp(z + t + a, [h, h], z, act=SimNorm(cfg.simnorm_dim))
+        self.reward = mlp(z + t + a, [h, h], cfg.num_bins)
+        self.termination = mlp(z + t, [h, h], 1) if episodic else None
+        self.pi_net = mlp(z + t, [h, h], 2 * a)
+        self.Qs = Ensemble(cfg.num_q, z + t + a, [h, h], cfg.num_bins, dropout=cfg.dropout)
+        self.apply(weight_init)
+        # Zero the last layers of reward and Q: initial predictions are exactly 0 (spec §2.1). pi is not zeroed.
+        nn.init.zeros_(self.reward[-1].weight)
+        nn.init.zeros_(self.Qs.layers[-1].weight)
+        self.target_Qs = copy.deepcopy(self.Qs).requires_grad_(False)
+        self.target_Qs.train(False)
+        self.register_buffer("bins", tmath.bin_values(cfg.num_bins, cfg.vmin, cfg.vmax), persistent=False)
+
+    # -- bookkeeping -----------------------------------------------------------------------------------------
+    def train(self, mode: bool = True) -> WorldModel:
+        super().train(mode)
+        self.target_Qs.train(False)  # target Qs never use dropout (spec §2.1, "Dropout status")
+        return self
+
+    def param_groups(self, lr: float, enc_lr_scale: float) -> list[dict]:
+        """Optimizer parameter groups of the world model (the policy prior has its own optimizer)."""
+        groups = [
+            {"params": list(self.encoder.parameters()), "lr": lr * enc_lr_scale},
+            {"params": list(self.dynamics.parameters())},
+            {"params": list(self.reward.parameters())},
+            {"params": list(self.Qs.parameters())},
+        ]
+        if self.termination is not None:
+            groups.append({"params": list(self.termination.parameters())})
+        if self.multitask:
+            groups.append({"params": list(self.task_emb.parameters())})
+        return groups
+
+    def component_sizes(self) -> dict[str, int]:
+        """Learnable parameters of each component (as in the paper's counts: target Qs excluded)."""
+        sizes = {
+            "encoder": count_parameters(self.encoder),
+            "dynamics": count_parameters(self.dynamics),
+            "reward": count_parameters(self.reward),
+        }
+        if self.termination is not None:
+            sizes["termination"] = count_parameters(self.termination)
+        sizes["policy"] = count_parameters(self.pi_net)
+        sizes["Q"] = count_parameters(self.Qs)
+        if self.multitask:
+            sizes["task"] = count_parameters(self.task_emb)
+        sizes["total"] = sum(sizes.values())
+        return sizes
+
+    @torch.no_grad()
+    def soft_update_target(self, tau: float) -> None:
+        """target <- target + tau * (online - target), every update (spec §2.5 step 8)."""
+        torch._foreach_lerp_(list(self.target_Qs.parameters()), list(self.Qs.parameters()), tau)
+
+    # -- task conditioning -----------------------------------------------------------------------------------
+    def _with_task(self, x: torch.Tensor, task: torch.Tensor | None) -> torch.Tensor:
+        """Append the task embedding: x (..., D) -> (..., D + task_dim)."""
+        if not self.multitask:
+            return x
+        # task must broadcast against x's leading dims: (B,) for (T, B, D) inputs, (N, 1) for (N, S, D).
+        emb = self.task_emb(task.long()).expand(*x.shape[:-1], -1)
+        return torch.cat([x, emb.to(x.dtype)], dim=-1)
+
+    def _mask(self, task: torch.Tensor | None) -> torch.Tensor | None:
+        return self.action_masks[task.long()] if self.multitask else None
+
+    # -- components ------------------------------------------------------------------------------------------
+    def encode(self, obs: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """obs (..., *obs_shape) -> z (..., latent_dim)."""
+        if self.cfg.obs == "rgb":
+            lead = obs.shape[: obs.dim() - 3]
+            z = self.encoder(obs.reshape(-1, *obs.shape[-3:]))
+            return z.view(*lead, -1)
+        return self.encoder(self._with_task(obs, task))
+
+    def next(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """Latent dynamics: z (..., L), a (..., A) -> z' (..., L)."""
+        return self.dynamics(torch.cat([self._with_task(z, task), a], dim=-1))
+
+    def reward_logits(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., L), (..., A) -> (..., num_bins) reward logits."""
+        return self.reward(torch.cat([self._with_task(z, task), a], dim=-1))
+
+    def termination_logits(self, z: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., L) -> (..., 1) termination logits (episodic tasks only)."""
+        if self.termination is None:
+            raise RuntimeError("the termination head exists only with episodic=true")
+        return self.termination(self._with_task(z, task))
+
+    def pi(self, z: torch.Tensor, task: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Sample from the squashed-Gaussian policy prior (spec §2.3).
+
+        Returns:
+            action (..., A) in (-1, 1) and a dict with ``mean`` (tanh'd), ``log_std``, ``entropy`` (..., 1) and
+            ``scaled_entropy`` (..., 1) = -A_active * pre-squash log-prob, the term used by the policy loss.
+        """
+        mean, raw = self.pi_net(self._with_task(z, task)).chunk(2, dim=-1)
+        mean, raw = mean.float(), raw.float()
+        log_std = tmath.log_std_from_raw(raw, self.cfg.log_std_min, self.cfg.log_std_max)
+        eps = torch.randn_like(mean)
+        mask = self._mask(task)
+        if mask is not None:
+            mean, log_std, eps = mean * mask, log_std * mask, eps * mask
+            action_dims = mask.sum(-1, keepdim=True)
+        else:
+            action_dims = float(self.action_dim)
+        log_prob = tmath.gaussian_logprob(eps, log_std)
+        scaled_log_prob = log_prob * action_dims
+        action = mean + eps * log_std.exp()
+        mean, action, log_prob = tmath.squash(mean, action, log_prob)
+        # Reference quirk kept (spec §8.3): the entropy term is -A * (pre-squash log-prob); the tanh correction
+        # cancels out of scaled_entropy up to the factor L / (L + 1e-8).
+        entropy_scale = scaled_log_prob / (log_prob + 1e-8)
+        info = {
+            "mean": mean,
+            "log_std": log_std,
+            "entropy": -log_prob,
+            "scaled_entropy": -log_prob * entropy_scale,
+        }
+        return action, info
+
+    def q_logits(
+        self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None, target: bool = False,
+        detach: bool = False,
+    ) -> torch.Tensor:
+        """All Q logits: (..., L), (..., A) -> (num_q, ..., num_bins)."""
+        x = torch.cat([self._with_task(z, task), a], dim=-1)
+        net = self.target_Qs if target else self.Qs
+        return net(x, detach=detach)
+
+    def q_value(
+        self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None,
+        reduce: Literal["min", "avg"] = "min", target: bool = False, detach: bool = False,
+    ) -> torch.Tensor:
+        """Q value from two randomly drawn ensemble members (one pair per call, spec §2.4): (..., 1)."""
+        logits = self.q_logits(z, a, task, target=target, detach=detach)
+        idx = torch.randperm(self.cfg.num_q, device=logits.device)[:2]
+        q = tmath.two_hot_inv(logits.index_select(0, idx), self.bins)
+        return q.min(0).values if reduce == "min" else q.mean(0)
+
+    def reward_value(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """Decoded reward prediction (..., 1)."""
+        return tmath.two_hot_inv(self.reward_logits(z, a, task), self.bins)

@@ -1,0 +1,69 @@
+"""Config parsing: reference key=value compatibility and clear errors."""
+
+import pytest
+
+from tdmpc2.config import MODEL_SIZES, Config, ConfigError, discount_for, parse_overrides, seed_steps_for
+
+
+def test_defaults_are_the_papers():
+    c = Config()
+    assert (c.horizon, c.num_samples, c.num_elites, c.num_pi_trajs, c.iterations) == (3, 512, 64, 24, 6)
+    assert (c.batch_size, c.lr, c.enc_lr_scale, c.grad_clip_norm, c.tau, c.rho) == (256, 3e-4, 0.3, 20, 0.01, 0.5)
+    assert (c.consistency_coef, c.reward_coef, c.value_coef) == (20, 0.1, 0.1)
+    assert (c.num_bins, c.vmin, c.vmax, c.num_q, c.dropout, c.simnorm_dim) == (101, -10, 10, 5, 0.01, 8)
+    assert (c.min_std, c.max_std, c.temperature, c.entropy_coef) == (0.05, 2, 0.5, 1e-4)
+
+
+def test_reference_command_line():
+    c = parse_overrides(["task=dog-run", "steps=7000000", "model_size=5", "seed=1"])
+    assert (c.task, c.steps, c.model_size, c.seed) == ("dog-run", 7_000_000, 5, 1)
+    assert parse_overrides(["steps=5*1000000"]).steps == 5_000_000
+    assert parse_overrides(["steps=1e6"]).steps == 1_000_000
+    assert parse_overrides(["compile=false", "mpc=False"]).mpc is False
+    assert parse_overrides(["checkpoint=???"]).checkpoint is None
+
+
+def test_model_size_presets_and_explicit_keys():
+    for size, preset in MODEL_SIZES.items():
+        c = parse_overrides([f"model_size={size}"])
+        assert all(getattr(c, k) == v for k, v in preset.items())
+    assert parse_overrides(["model_size=1", "mlp_dim=64"]).mlp_dim == 64
+    assert parse_overrides(["task=mt30", "model_size=19"]).latent_dim == 512
+
+
+@pytest.mark.parametrize(
+    ("arg", "needle"),
+    [
+        ("horizn=3", "Did you mean: horizon"),
+        ("rho=1.5", "rho=1.5 is out of range"),
+        ("model_size=7", "choose one of: 1, 5, 19, 48, 317"),
+        ("steps=abc", "expected an integer"),
+        ("mpc=maybe", "expected a boolean"),
+        ("num_elites=1000", "num_elites=1000 must be <= num_samples=512"),
+        ("latent_dim=100", "divisible by simnorm_dim"),
+        ("action_dim=3", "read from the environment"),
+        ("device=tpu", "choose auto, cpu, cuda"),
+        ("horizon", "expected key=value"),
+    ],
+)
+def test_bad_input_is_explained(arg, needle):
+    with pytest.raises(ConfigError, match=None) as e:
+        parse_overrides([arg])
+    assert needle in str(e.value)
+
+
+def test_heuristics():
+    c = Config()
+    assert discount_for(c, 500) == pytest.approx(0.99)
+    assert discount_for(c, 100) == pytest.approx(0.95)
+    assert discount_for(c, 10_000) == pytest.approx(0.995)
+    assert seed_steps_for(c, 500) == 2500 and seed_steps_for(c, 100) == 1000
+    assert seed_steps_for(c.replace(seed_steps=7), 500) == 7
+
+
+def test_derived_values():
+    assert Config().bin_size == pytest.approx(0.2)
+    assert Config(task="mt80").effective_task_dim == 96
+    assert Config(task="mt30").effective_task_dim == 64
+    assert Config(task="mt30", model_size=1).effective_task_dim == 96
+    assert Config(task="walker-walk").effective_task_dim == 0
