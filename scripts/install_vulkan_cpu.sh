@@ -25,7 +25,10 @@ set -euo pipefail
 
 DIR="${1:-${TDMPC2_VULKAN_DIR:-$HOME/.cache/tdmpc2-vulkan}}"
 MESA_VERSION="${MESA_VERSION:-25.0.7-2~bpo12+1}"
-ARCH_TRIPLET="$(gcc -dumpmachine 2>/dev/null || echo x86_64-linux-gnu)"
+# Multiarch triplet of the system libraries (x86_64-linux-gnu, aarch64-linux-gnu, ...).
+ARCH_TRIPLET="$(dirname "$(find /usr/lib /lib -maxdepth 2 -name 'libc.so.6' -path '*-linux-gnu*' 2>/dev/null \
+    | head -n1)" 2>/dev/null | xargs basename 2>/dev/null || true)"
+case "$ARCH_TRIPLET" in *-linux-gnu*) ;; *) ARCH_TRIPLET=x86_64-linux-gnu ;; esac
 LIBDIR="$DIR/root/usr/lib/$ARCH_TRIPLET"
 ICD="$DIR/lvp_icd_local.json"
 

@@ -84,21 +84,26 @@ class MPPI:
         task_b = task.view(N, 1) if task is not None else None
         mask = model.action_masks[task].unsqueeze(1) if task is not None else None  # (N, 1, A)
         zs = z.unsqueeze(1).expand(N, S, z.shape[-1])
-        actions = torch.empty(H, N, S, A, device=z.device)
+        pi_actions = None
         if P > 0:
             # Policy-prior trajectories are rolled out once and reused in every iteration (spec §8.9).
             _z = z.unsqueeze(1).expand(N, P, z.shape[-1])
-            for t in range(H - 1):
-                actions[t, :, :P], _ = model.pi(_z, task_b)
-                _z = model.next(_z, actions[t, :, :P], task_b)
-            actions[-1, :, :P], _ = model.pi(_z, task_b)
+            steps = []
+            for t in range(H):
+                a_t, _ = model.pi(_z, task_b)
+                steps.append(a_t)
+                if t < H - 1:
+                    _z = model.next(_z, a_t, task_b)
+            pi_actions = torch.stack(steps)  # (H, N, P, A)
         # Warm start: previous mean shifted by one step, last step reset to 0; std always restarts at max_std.
         shifted = torch.cat([prev_mean[1:], torch.zeros_like(prev_mean[:1])], dim=0)
         mean = torch.where(t0.view(1, N, 1), torch.zeros_like(shifted), shifted)
         std = torch.full((H, N, A), self.max_std, device=z.device)
         for _ in range(self.iterations):
             noise = torch.randn(H, N, S - P, A, device=z.device)
-            actions[:, :, P:] = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
+            actions = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
+            if pi_actions is not None:
+                actions = torch.cat([pi_actions.to(actions.dtype), actions], dim=2)  # (H, N, S, A)
             if mask is not None:
                 actions = actions * mask
             value = self.estimate_value(model, zs, actions, task_b, discount).nan_to_num(0.0).squeeze(-1)

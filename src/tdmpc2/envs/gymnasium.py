@@ -206,6 +206,7 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     """
     from .registry import CUSTOM
 
+    require_state_obs(cfg, task, "Gymnasium" if task.startswith("gym/") else "custom")
     limit: int | None = None
     if task.startswith("gym/"):
         domain = "gym"
@@ -219,9 +220,7 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
         env = _call_factory(_resolve_entry_point(task), cfg.seed, task)
     else:
         raise _unknown(f"the Gymnasium adapter does not serve task {task!r}")
-    # Checked after building so that an unknown gym id is reported as such first; the env is closed on error.
     try:
-        require_state_obs(cfg, task, "Gymnasium" if domain == "gym" else "custom")
         env = _check_spaces(env, task)
     except Exception:
         env.close()

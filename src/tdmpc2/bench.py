@@ -1,0 +1,130 @@
+"""Speed benchmark: milliseconds per planning call and per update, achieved GFLOP/s against a measured matmul
+peak, and agent steps/s of the training loop (``tdmpc2 bench task=cartpole-swingup model_size=1``).
+
+Timings are medians over repeats (machines here are shared and noisy); compare configurations as ratios measured
+in the same process.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import statistics
+import time
+
+import torch
+
+from .agent import TDMPC2
+from .config import parse_overrides
+from .envs import make_env
+
+
+def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
+
+
+def _flops(fn) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def matmul_peak_gflops(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:
+    """Measured throughput of a square n x n matmul (the bound of MLP-shaped work) in GFLOP/s."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    ms = _median_ms(lambda: a @ b, repeats, warmup=3)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict:
+    """Time plan() and update() of an agent configured by ``args`` (key=value) on synthetic inputs of the
+    task's shapes; optionally run ``loop_steps`` agent steps of the real training loop after seeding."""
+    cfg = parse_overrides(args)
+    env, spec = make_env(cfg)
+    agent = TDMPC2(cfg, spec)
+    B, H = cfg.batch_size, cfg.horizon
+    obs = torch.as_tensor(env.reset(seed=0)[0]).unsqueeze(0)
+    obs = obs if obs.dtype == torch.uint8 else obs.float()
+    from .agent import Batch
+
+    batch = Batch(
+        obs=obs.expand(H + 1, B, *obs.shape[1:]).clone() + (0 if obs.dtype == torch.uint8 else
+                                                            0.01 * torch.randn(H + 1, B, *obs.shape[1:])),
+        action=torch.rand(H, B, spec.action_dim) * 2 - 1,
+        reward=torch.rand(H, B, 1),
+        terminated=torch.zeros(H, B, 1),
+    )
+    act = lambda: agent.act(obs, t0=False)
+    upd = lambda: agent.update(batch)["total_loss"].item()
+    plan_ms = _median_ms(act, repeats)
+    update_ms = _median_ms(upd, repeats)
+    plan_flops, update_flops = _flops(act), _flops(upd)
+    result = {
+        "args": " ".join(args),
+        "plan_ms": plan_ms,
+        "update_ms": update_ms,
+        "plan_gflop": plan_flops / 1e9,
+        "update_gflop": update_flops / 1e9,
+        "plan_gflops_per_s": plan_flops / (plan_ms * 1e6),
+        "update_gflops_per_s": update_flops / (update_ms * 1e6),
+        "est_agent_steps_per_s": 1e3 / (plan_ms + update_ms),
+    }
+    if loop_steps:
+        from .trainer import OnlineTrainer
+
+        loop_cfg = cfg.replace(steps=loop_steps + 200, seed_steps=200, eval_freq=10**9, save_agent=False,
+                               save_csv=False, progress=False, work_dir="/tmp/tdmpc2-bench")
+        trainer = OnlineTrainer(loop_cfg)
+        t = time.perf_counter()
+        trainer.train()
+        wall = time.perf_counter() - t
+        result["loop_agent_steps_per_s"] = loop_steps / max(wall, 1e-9)  # includes the 200-step seed phase
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if torch.cuda.is_available():
+        result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    env.close()
+    return result
+
+
+def machine() -> dict:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
+
+
+def main(args: list[str]) -> int:
+    """``tdmpc2 bench [repeats=N] [loop_steps=N] key=value ...``: prints one JSON line of results."""
+    repeats, loop_steps, rest = 10, 0, []
+    for a in args:
+        if a.startswith("repeats="):
+            repeats = int(a.split("=", 1)[1])
+        elif a.startswith("loop_steps="):
+            loop_steps = int(a.split("=", 1)[1])
+        else:
+            rest.append(a)
+    if not any(a.startswith("task=") for a in rest):
+        rest.insert(0, "task=cartpole-swingup")
+    out = {
+        "machine": machine(),
+        "matmul_peak_gflops": {
+            "float32": matmul_peak_gflops(torch.float32), "bfloat16": matmul_peak_gflops(torch.bfloat16)
+        },
+        **bench_agent(rest, repeats=repeats, loop_steps=loop_steps),
+    }
+    print(json.dumps(out, indent=1))
+    return 0
