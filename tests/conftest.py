@@ -8,7 +8,8 @@ import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# Tests use tiny networks, where a second intra-op thread only adds synchronisation overhead.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)
@@ -19,7 +20,7 @@ def _seed():
 
 def tiny_overrides(**extra) -> list[str]:
     """A small, fast architecture for behaviour tests (not the paper's sizes)."""
-    base = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, num_samples=64, num_elites=8,
-                num_pi_trajs=4, iterations=2, batch_size=16, device="cpu", progress="false")
+    base = dict(model_size=1, mlp_dim=32, enc_dim=32, latent_dim=16, num_samples=32, num_elites=4,
+                num_pi_trajs=2, iterations=1, batch_size=8, device="cpu", progress="false")
     base.update(extra)
     return [f"{k}={v}" for k, v in base.items()]

@@ -506,7 +506,7 @@ def test_gym_errors():
 
 def test_custom_entry_point():
     """task=test_envs_domains:make_toy imports the factory, passes the seed, rescales to [0, 10]."""
-    env, spec = make_env(cfg_for("test_envs_domains:make_toy", 11))
+    env, spec = make_env(cfg_for(f"{__name__}:make_toy", 11))
     toy = env.unwrapped
     assert isinstance(toy, ToyEnv) and toy.seed_given == 11
     assert (spec.domain, spec.obs_shape, spec.action_dim, spec.episode_length) == ("custom", (2,), 1, 1000)
@@ -518,7 +518,7 @@ def test_custom_entry_point():
         assert toy.last_action[0] == pytest.approx(expected) and reward == pytest.approx(expected)
     env.close()
     with pytest.raises(UnknownTaskError, match="no attribute"):
-        make_env(cfg_for("test_envs_domains:no_such_factory"))
+        make_env(cfg_for(f"{__name__}:no_such_factory"))
 
 
 def test_custom_register(monkeypatch):

@@ -1,6 +1,11 @@
 """TD-MPC2 (Hansen, Su, Wang, ICLR 2024) in PyTorch: model-based RL with an implicit world model, MPPI
 planning in latent space guided by a policy prior, on CPU and GPU."""
 
+import os
+
+# MuJoCo picks its OpenGL backend at first import; glfw (its default) fails without a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from .agent import TDMPC2, Batch
 from .config import MODEL_SIZES, Config, ConfigError, parse_overrides
 from .envs import EnvSpec, make_env, register

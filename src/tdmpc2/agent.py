@@ -68,11 +68,12 @@ class TDMPC2:
             action_dims=list(spec.action_dims) if spec.multitask else None, episodic=self.episodic,
         ).to(self.device)
         self.model.eval()
+        # Fused Adam (one kernel over all parameters) on the CPU and in eager CUDA; the foreach + capturable
+        # variant under compile on CUDA (CUDA graphs need the step counter on the device).
         capturable = self.device.type == "cuda" and cfg.compile
-        self.optim = torch.optim.Adam(
-            self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, capturable=capturable
-        )
-        self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable)
+        adam = dict(capturable=True, foreach=True) if capturable else dict(fused=True)
+        self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, **adam)
+        self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, **adam)
         self.scale = RunningScale(cfg.tau).to(self.device)
         self.planner = MPPI(cfg, spec.action_dim)
         if spec.multitask:

@@ -70,7 +70,8 @@ def _evaluate(args: list[str]) -> int:
     if "config" in ckpt:
         saved = {k: v for k, v in ckpt["config"].items() if k in {f.name for f in dataclasses.fields(Config)}}
         cfg = parse_overrides([], base=Config(**saved),
-                              **{k: getattr(cli, k) for k in given if k != "model_size"})
+                              **{k: getattr(cli, k) for k in given if k != "model_size"},
+                              **({"model_size": cli.model_size} if "model_size" in given else {}))
     else:  # official checkpoint: the command line says what it is (task, model_size, ...)
         cfg = cli
     if cfg.multitask:

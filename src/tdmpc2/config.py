@@ -227,7 +227,7 @@ _FALSE = {"false", "0", "no", "off"}
 
 
 def _base_types(annotation: Any) -> tuple[type, ...]:
-    tp = eval(annotation, vars(typing)) if isinstance(annotation, str) else annotation  # noqa: S307
+    tp = eval(annotation, vars(typing)) if isinstance(annotation, str) else annotation
     if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
         return tuple(t for t in typing.get_args(tp))
     return (tp,)
@@ -355,7 +355,7 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
             raise ConfigError(f"unknown key {key!r}.{_closest(key, list(known))}")
         values[key] = value
     base = base or Config()
-    size = values.get("model_size", base.model_size)
+    size = values.get("model_size")  # a preset applies when model_size is given, not from an earlier base config
     if size is not None and size in MODEL_SIZES:
         preset = dict(MODEL_SIZES[size])
         if values.get("task", base.task) == "mt30" and size == 19:

@@ -96,24 +96,32 @@ class EnsembleLinear(nn.Module):
             nn.init.ones_(self.ln.weight)
             nn.init.zeros_(self.ln.bias)
 
-    def forward(self, x: torch.Tensor, shared_input: bool, detach: bool = False) -> torch.Tensor:
-        """x: (N, in) when ``shared_input`` (same input for every member), else (num, N, in). Returns (num, N, out)."""
+    def forward(
+        self, x: torch.Tensor, shared_input: bool, detach: bool = False, members: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """x: (N, in) when ``shared_input`` (same input for every member), else (M, N, in). Returns (M, N, out)
+        where M = num, or len(members) when only the ensemble members ``members`` are evaluated."""
         w, b = self.weight, self.bias
+        g, beta = (self.ln.weight, self.ln.bias) if self.ln is not None else (None, None)
+        if members is not None:
+            w, b = w.index_select(0, members), b.index_select(0, members)
+            if g is not None:
+                g, beta = g.index_select(0, members), beta.index_select(0, members)
         if detach:
             w, b = w.detach(), b.detach()
+            if g is not None:
+                g, beta = g.detach(), beta.detach()
+        num = w.shape[0]
         if shared_input:
             # One (N, in) @ (in, num*out) matmul instead of num small ones.
             y = F.linear(x, w.reshape(-1, self.in_features), b.reshape(-1))
-            y = y.view(x.shape[0], self.num, self.out_features).transpose(0, 1)
+            y = y.view(x.shape[0], num, self.out_features).transpose(0, 1)
         else:
             y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
-        if self.ln is None:
+        if g is None:
             return y
         if self.dropout > 0:
             y = F.dropout(y, self.dropout, self.training)
-        g, beta = self.ln.weight, self.ln.bias
-        if detach:
-            g, beta = g.detach(), beta.detach()
         y = F.layer_norm(y, (self.out_features,)) * g.unsqueeze(1) + beta.unsqueeze(1)
         return F.mish(y)
 
@@ -134,14 +142,18 @@ class Ensemble(nn.Module):
         )
         self.layers.append(EnsembleLinear(num, dims[-1], out_dim, normed=False))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (..., in_dim) -> (num, ..., out_dim). ``detach`` evaluates with detached weights, so gradients reach
-        the input but not the ensemble (used by the policy loss)."""
+    def forward(self, x: torch.Tensor, detach: bool = False, members: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (..., in_dim) -> (M, ..., out_dim), M = num or len(members).
+
+        ``detach`` evaluates with detached weights, so gradients reach the input but not the ensemble (used by the
+        policy loss). ``members`` evaluates only those members: the same outputs as indexing the full result,
+        at a fraction of the cost when two of five Q-functions are needed.
+        """
         lead = x.shape[:-1]
         h = x.reshape(-1, x.shape[-1])
         for i, layer in enumerate(self.layers):
-            h = layer(h, shared_input=i == 0, detach=detach)
-        return h.view(self.num, *lead, h.shape[-1])
+            h = layer(h, shared_input=i == 0, detach=detach, members=members)
+        return h.view(h.shape[0], *lead, h.shape[-1])
 
 
 class ShiftAug(nn.Module):

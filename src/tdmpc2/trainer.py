@@ -14,7 +14,7 @@ import torch
 from . import checkpoint as ckpt_io
 from .agent import TDMPC2
 from .buffer import ReplayBuffer
-from .config import Config, seed_steps_for
+from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
 from .logger import Logger
 
@@ -83,7 +83,8 @@ class OnlineTrainer:
 
     def __init__(self, cfg: Config) -> None:
         if cfg.multitask:
-            raise ValueError(f"task={cfg.task} is a multitask set: online training is single-task")
+            raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task (multitask "
+                              "training from the mt30/mt80 datasets is offline)")
         self.cfg = cfg
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
@@ -236,12 +237,14 @@ class OnlineTrainer:
                              f"{episode_start:,}: rerun the same command with resume=true to continue")
         finally:
             signal.signal(signal.SIGTERM, prev_handler)
+        # The reference loop takes steps + 1 env steps; the last one starts an episode that is dropped.
+        step = min(step, cfg.steps)
         if not interrupted and cfg.save_agent:
-            self.save(min(step, cfg.steps))
+            self.save(step)
             ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._trainer_state(step)),
                                 self.run_dir / "models" / "final.pt")
         self.logger.close()
-        return TrainResult(agent, min(step, cfg.steps), self.num_updates, self.episodes, self.evals,
+        return TrainResult(agent, step, self.num_updates, self.episodes, self.evals,
                            self.run_dir, interrupted)
 
     def _log_episode(self, step, ep_reward, length, info, terminated, metrics, wall, n_updates) -> None:

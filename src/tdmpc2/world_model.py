@@ -179,21 +179,21 @@ class WorldModel(nn.Module):
 
     def q_logits(
         self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None, target: bool = False,
-        detach: bool = False,
+        detach: bool = False, members: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """All Q logits: (..., L), (..., A) -> (num_q, ..., num_bins)."""
+        """Q logits of all (or the selected) ensemble members: (..., L), (..., A) -> (M, ..., num_bins)."""
         x = torch.cat([self._with_task(z, task), a], dim=-1)
         net = self.target_Qs if target else self.Qs
-        return net(x, detach=detach)
+        return net(x, detach=detach, members=members)
 
     def q_value(
         self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None,
         reduce: Literal["min", "avg"] = "min", target: bool = False, detach: bool = False,
     ) -> torch.Tensor:
         """Q value from two randomly drawn ensemble members (one pair per call, spec §2.4): (..., 1)."""
-        logits = self.q_logits(z, a, task, target=target, detach=detach)
-        idx = torch.randperm(self.cfg.num_q, device=logits.device)[:2]
-        q = tmath.two_hot_inv(logits.index_select(0, idx), self.bins)
+        # Only the two drawn members are evaluated (identical values, 2/num_q of the cost).
+        idx = torch.rand(self.cfg.num_q, device=z.device).argsort()[:2]
+        q = tmath.two_hot_inv(self.q_logits(z, a, task, target=target, detach=detach, members=idx), self.bins)
         return q.min(0).values if reduce == "min" else q.mean(0)
 
     def reward_value(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from collections import deque
+from typing import ClassVar
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; glfw (the default) fails without a display
 
@@ -51,7 +52,7 @@ class DMControlEnv(gym.Env):
     ``terminated`` is true only when dm_control ends an episode with discount 0; its time limit is a truncation.
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, task: str, seed: int, render_size: int = 384) -> None:
         self.task = task

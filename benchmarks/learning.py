@@ -1,0 +1,139 @@
+"""Learning benchmark: train on tasks for a budget of environment frames, then compare with the published curves.
+
+Usage::
+
+    python benchmarks/learning.py run --tasks cartpole-balance cup-catch --frames 100000 --seeds 1 \
+        --out benchmarks/results/cpu -- model_size=1 eval_episodes=2 eval_freq=2500
+    python benchmarks/learning.py report --out benchmarks/results/cpu
+
+``run`` trains each (task, seed) with ``tdmpc2 train`` (extra ``key=value`` after ``--``) into
+``<out>/<task>/<seed>/`` (resumable: rerun the same command). ``report`` writes ``<out>/summary.md`` (our last
+evaluation beside the reference TD-MPC2 seeds at the same number of frames) and ``<out>/<task>.png`` (our curve
+over the reference curves of TD-MPC2, TD-MPC, SAC and DreamerV3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import subprocess
+import sys
+from pathlib import Path
+
+REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "results"
+
+
+def read_curve(path: Path, key: str = "reward") -> dict[int, list[tuple[int, float]]]:
+    """{seed: [(frames, value), ...]} from a reference CSV (step,reward|success,seed)."""
+    out: dict[int, list[tuple[int, float]]] = {}
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            value = float(row.get(key, row.get("success", "nan")))
+            out.setdefault(int(row["seed"]), []).append((int(float(row["step"])), value))
+    return {s: sorted(v) for s, v in out.items()}
+
+
+def interp(curve: list[tuple[int, float]], x: int) -> float:
+    if x <= curve[0][0]:
+        return curve[0][1]
+    for (x0, y0), (x1, y1) in itertools.pairwise(curve):
+        if x0 <= x <= x1:
+            return y0 + (y1 - y0) * (x - x0) / max(x1 - x0, 1)
+    return curve[-1][1]
+
+
+def run(args: argparse.Namespace) -> None:
+    for task in args.tasks:
+        for seed in args.seeds:
+            work = Path(args.out) / task / str(seed)
+            # frames -> agent steps: every paper DMControl/Meta-World/ManiSkill task uses action repeat 2
+            repeat = 1 if task.startswith(("myo-", "gym/")) else 2
+            cmd = [sys.executable, "-m", "tdmpc2", "train", f"task={task}", f"seed={seed}",
+                   f"steps={args.frames // repeat}", f"work_dir={work}", "resume=true", "save_buffer=true",
+                   *args.overrides]
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True)
+
+
+def report(args: argparse.Namespace) -> None:
+    out = Path(args.out)
+    lines = ["| task | seed | frames | our reward | reference TD-MPC2 at same frames (seeds) | inside spread |",
+             "|---|---|---|---|---|---|"]
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir()):
+        task = task_dir.name
+        ref_path = REFERENCE / "tdmpc2" / f"{task}.csv"
+        ref = read_curve(ref_path) if ref_path.is_file() else {}
+        curves = {}
+        for seed_dir in sorted(task_dir.iterdir()):
+            eval_csv = seed_dir / "eval.csv"
+            if not eval_csv.is_file():
+                continue
+            with open(eval_csv) as f:
+                rows = list(csv.DictReader(f))
+            if not rows:
+                continue
+            pts = [(int(float(r["step"])), float(r["episode_reward"])) for r in rows]
+            curves[seed_dir.name] = pts
+            frames, ours = pts[-1]
+            refs = [interp(c, frames) for c in ref.values()]
+            inside = "yes" if (refs and min(refs) <= ours <= max(refs)) or (refs and ours > max(refs)) else "no"
+            ref_s = ", ".join(f"{r:.0f}" for r in refs) if refs else "n/a"
+            lines.append(f"| {task} | {seed_dir.name} | {frames:,} | {ours:.1f} | {ref_s} | {inside} |")
+        _plot(task, curves, out / f"{task}.png")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def _plot(task: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install 'tdmpc2[plot]'); skipping plots", file=sys.stderr)
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    xmax = max((p[-1][0] for p in curves.values()), default=100_000)
+    for algo, color in (("tdmpc2", "tab:blue"), ("tdmpc", "tab:orange"), ("sac", "tab:green"),
+                        ("dreamerv3", "tab:purple")):
+        ref_path = REFERENCE / algo / f"{task}.csv"
+        if not ref_path.is_file():
+            continue
+        for i, curve in enumerate(read_curve(ref_path).values()):
+            pts = [(x, y) for x, y in curve if x <= max(xmax * 1.5, 200_000)]
+            ax.plot(*zip(*pts, strict=True), color=color, alpha=0.35, label=f"{algo} (published)" if i == 0 else None)
+    for seed, pts in curves.items():
+        ax.plot(*zip(*pts, strict=True), color="black", marker="o", label=f"ours, seed {seed}")
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel("episode return")
+    ax.set_title(task)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    overrides: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, overrides = argv[:i], argv[i + 1:]
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--tasks", nargs="+", default=["cartpole-balance", "cup-catch", "reacher-easy"])
+    r.add_argument("--frames", type=int, default=100_000)
+    r.add_argument("--seeds", nargs="+", type=int, default=[1])
+    r.add_argument("--out", default="benchmarks/results/cpu")
+    rep = sub.add_parser("report")
+    rep.add_argument("--out", default="benchmarks/results/cpu")
+    args = p.parse_args(argv)
+    args.overrides = overrides
+    run(args) if args.command == "run" else report(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,70 @@
+"""Replay buffer: contiguous slices inside episodes, FIFO capacity, variable lengths, state round trip."""
+
+import numpy as np
+import torch
+
+from tdmpc2.buffer import ReplayBuffer
+
+
+def episode(T, eid, A=1, terminated=False):
+    obs = torch.stack([torch.tensor([eid, t], dtype=torch.float32) for t in range(T + 1)])
+    term = torch.zeros(T + 1)
+    if terminated:
+        term[-1] = 1
+    act = torch.full((T + 1, A), float(eid))
+    act[0] = float("nan")
+    rew = torch.arange(T + 1, dtype=torch.float32)
+    rew[0] = float("nan")
+    return {"obs": obs, "action": act, "reward": rew, "terminated": term}
+
+
+def test_slices_are_contiguous_and_within_one_episode():
+    buf = ReplayBuffer(1000, horizon=3, batch_size=64, seed=0)
+    for i, T in enumerate([3, 10, 50, 2]):  # the 2-step episode is too short for a 4-row slice
+        buf.add(episode(T, i, terminated=i == 1))
+    for _ in range(20):
+        b = buf.sample()
+        assert b.obs.shape == (4, 64, 2) and b.action.shape == (3, 64, 1) and b.reward.shape == (3, 64, 1)
+        eid, t = b.obs[..., 0], b.obs[..., 1]
+        assert torch.all(eid == eid[0]) and torch.all(t[1:] - t[:-1] == 1)
+        assert not torch.isnan(b.action).any() and not torch.isnan(b.reward).any()
+        assert torch.all(b.reward[:, :, 0] == t[1:])  # reward row t belongs to the transition into obs t
+        assert torch.all(eid != 3)
+
+
+def test_terminated_kept_per_step():
+    buf = ReplayBuffer(100, horizon=3, batch_size=256, seed=0)
+    buf.add(episode(3, 0, terminated=True))
+    b = buf.sample()
+    assert torch.all(b.terminated[:, :, 0] == torch.tensor([0.0, 0.0, 1.0]).view(3, 1))
+
+
+def test_trajectory_sampling_is_uniform_over_episodes():
+    buf = ReplayBuffer(10_000, horizon=3, batch_size=4000, seed=0)
+    buf.add(episode(4, 0))  # 1 window
+    buf.add(episode(103, 1))  # 100 windows
+    frac_short = (buf.sample().obs[0, :, 0] == 0).float().mean().item()
+    assert abs(frac_short - 0.5) < 0.05
+    buf.sampling = "window"
+    frac_short = (buf.sample().obs[0, :, 0] == 0).float().mean().item()
+    assert frac_short < 0.03
+
+
+def test_fifo_eviction_keeps_episodes_whole():
+    buf = ReplayBuffer(25, horizon=3, batch_size=32, seed=0)
+    for i in range(6):
+        buf.add(episode(9, i))  # 10 rows each
+    assert buf.num_stored_episodes == 2 and len(buf) == 20
+    ids = set(buf.sample().obs[0, :, 0].tolist())
+    assert ids <= {4.0, 5.0}
+
+
+def test_state_dict_round_trip():
+    buf = ReplayBuffer(100, horizon=3, batch_size=8, seed=0)
+    for i in range(3):
+        buf.add(episode(10, i))
+    state = buf.state_dict()
+    other = ReplayBuffer(100, horizon=3, batch_size=8, seed=123)
+    other.load_state_dict(state)
+    assert np.array_equal(buf.sample_indices(), other.sample_indices())
+    assert torch.equal(buf.sample().obs, other.sample().obs)

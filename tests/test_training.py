@@ -1,0 +1,156 @@
+"""End-to-end on real DMControl cartpole: training updates weights, checkpoints round-trip, SIGKILL + resume,
+evaluate command, clear errors for bad input and mismatched checkpoints."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from tdmpc2 import checkpoint as ckpt_io
+from tdmpc2.agent import TDMPC2
+from tdmpc2.cli import main
+from tdmpc2.config import parse_overrides
+from tdmpc2.convert import convert_official
+from tdmpc2.trainer import OnlineTrainer
+
+from .conftest import tiny_overrides
+
+RUN = ["task=cartpole-balance", "steps=1000", "seed_steps=500", "eval_freq=500", "eval_episodes=1"]
+
+
+def rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    work = tmp_path_factory.mktemp("run")
+    cfg = parse_overrides([*tiny_overrides(), *RUN, f"work_dir={work}"])
+    trainer = OnlineTrainer(cfg)
+    initial = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    result = trainer.train()
+    return cfg, work, initial, result
+
+
+def test_training_runs_updates_and_changes_weights(trained):
+    _, work, initial, result = trained
+    assert result.step == 1000 and result.num_updates == 500 + 500
+    final = result.agent.model.state_dict()
+    changed = [k for k in initial if not torch.equal(initial[k], final[k])]
+    assert {"encoder.0.weight", "dynamics.0.weight", "reward.2.weight", "Qs.layers.2.weight",
+            "pi_net.2.weight"} <= set(changed)
+    evals = rows(work / "eval.csv")
+    assert [int(r["agent_step"]) for r in evals] == [0, 500, 1000]
+    assert [int(r["step"]) for r in evals] == [0, 1000, 2000]  # environment frames (action repeat 2)
+    train_rows = rows(work / "train.csv")
+    assert len(train_rows) == 2 and float(train_rows[-1]["total_loss"]) > 0
+    for key in ("consistency_loss", "reward_loss", "value_loss", "grad_norm", "pi_loss", "agent_steps_per_second"):
+        assert key in train_rows[-1]
+    assert (work / "config.json").is_file() and (work / "models" / "final.pt").is_file()
+
+
+def test_checkpoint_is_complete_and_gives_identical_actions(trained):
+    cfg, work, _, result = trained
+    ckpt = ckpt_io.load_file(work / "models" / "final.pt")
+    assert ckpt["version"] == ckpt_io.VERSION
+    assert {"model", "optim", "pi_optim", "scale"} <= set(ckpt["agent"])
+    assert ckpt["trainer"]["step"] == 1000 and ckpt["trainer"]["num_updates"] == 1000
+    other = TDMPC2(cfg, result.agent.spec)
+    other.load_state_dict(ckpt["agent"])
+    obs = torch.randn(2, 5)
+    torch.manual_seed(3)
+    a = result.agent.act(obs, t0=True, eval_mode=True)
+    torch.manual_seed(3)
+    b = other.act(obs, t0=True, eval_mode=True)
+    assert torch.equal(a, b)
+    assert torch.equal(other.scale.value, result.agent.scale.value)
+
+
+def test_evaluate_command(trained, capsys):
+    _, work, _, _ = trained
+    assert main(["evaluate", f"checkpoint={work / 'models' / 'final.pt'}", "eval_episodes=1"]) == 0
+    assert "cartpole-balance: reward" in capsys.readouterr().out
+
+
+def test_mismatched_checkpoint_says_what_differs(trained, capsys):
+    _, work, _, _ = trained
+    code = main(["evaluate", f"checkpoint={work / 'models' / 'final.pt'}", "task=cartpole-balance",
+                 "model_size=5", "eval_episodes=1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "does not match" in err and "mlp_dim" in err
+
+
+def test_resume_after_sigkill(tmp_path):
+    """Kill the training process with SIGKILL after its first checkpoint; rerun with resume=true."""
+    args = [*tiny_overrides(), *RUN, "checkpoint_freq=500", "save_buffer=true", f"work_dir={tmp_path}"]
+    cmd = [sys.executable, "-m", "tdmpc2", "train", *args]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpt = tmp_path / "models" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert ckpt.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    saved = ckpt_io.load_file(ckpt)
+    assert saved["trainer"]["step"] == 500 and saved["buffer"] is not None
+    out = subprocess.run([*cmd, "resume=true"], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "resumed from" in out.stdout
+    evals = [int(r["agent_step"]) for r in rows(tmp_path / "eval.csv")]
+    assert evals == [0, 500, 1000]  # nothing lost, nothing duplicated
+    final = ckpt_io.load_file(tmp_path / "models" / "final.pt")
+    assert final["trainer"]["step"] == 1000 and final["trainer"]["num_updates"] == 1000
+    assert not list((tmp_path / "models").glob(".*.tmp"))  # no temp files left behind
+
+
+def test_official_checkpoint_conversion_round_trip():
+    cfg = parse_overrides(tiny_overrides())
+    agent = TDMPC2(cfg, OnlineTrainer.__init__.__globals__["EnvSpec"](
+        task="cartpole-balance", domain="dmcontrol", obs_shape=(5,), action_dim=1, episode_length=500))
+    ours = agent.model.state_dict()
+    names = ("weight", "bias", "ln.weight", "ln.bias")
+    official = {"log_std_min": torch.tensor(-10), "log_std_dif": torch.tensor(12)}
+    for k, v in ours.items():
+        for mine, theirs in (("encoder.", "_encoder.state."), ("dynamics.", "_dynamics."), ("reward.", "_reward."),
+                             ("pi_net.", "_pi.")):
+            if k.startswith(mine):
+                official[theirs + k[len(mine):]] = v
+    for layer in range(3):  # old flat format: index = 4 * layer + name
+        for j, name in enumerate(names):
+            key = f"Qs.layers.{layer}.{name}"
+            if key in ours:
+                official[f"_Qs.params.{4 * layer + j}"] = ours[key]
+                official[f"_target_Qs.params.{4 * layer + j}"] = ours["target_" + key]
+    converted = convert_official({"model": official})
+    assert set(converted) == set(ours)
+    assert all(torch.equal(converted[k], ours[k]) for k in ours)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["train", "task=cartpole-balanse"], "Did you mean: cartpole-balance"),
+        (["train", "task=cartpole-balance", "horizn=5"], "Did you mean: horizon"),
+        (["evaluate", "checkpoint=/nonexistent.pt"], "does not exist"),
+        (["train", "task=mt80"], "multitask"),
+    ],
+)
+def test_cli_errors_are_clear(argv, needle, capsys):
+    code = main(argv)
+    captured = capsys.readouterr()
+    assert code == 2 and needle in captured.err
+
+
+def test_describe_from_task_set_facts(capsys):
+    assert main(["describe", "task=mt80", "model_size=5"]) == 0
+    out = capsys.readouterr().out
+    assert "5,389,930" in out and "167,936" in out and "3,156,985" in out
