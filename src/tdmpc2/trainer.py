@@ -95,7 +95,11 @@ class OnlineTrainer:
         self.eval_env, _ = make_env(cfg, seed=cfg.seed + 1_000_003)
         self.agent = TDMPC2(cfg, self.spec)
         self.seed_steps = seed_steps_for(cfg, self.spec.episode_length)
-        capacity = max(min(cfg.buffer_size, cfg.steps + 1), 2 * (self.spec.episode_length + 1))
+        # buffer_size counts transitions (as the reference's rows, capped by steps); each stored episode also
+        # has one observation-only row and storage may leave up to one episode unused when it wraps.
+        L = self.spec.episode_length
+        transitions = min(cfg.buffer_size, cfg.steps + 1)
+        capacity = transitions + transitions // L + 2 * (L + 1)
         self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=cfg.seed)
         self.step = 0
         self.episodes = 0
@@ -235,6 +239,9 @@ class OnlineTrainer:
                 self.save(episode_start)
             self.logger.info(f"\ninterrupted at agent step {step:,}; checkpoint written at step "
                              f"{episode_start:,}: rerun the same command with resume=true to continue")
+        except BaseException:
+            self.logger.close()
+            raise
         finally:
             signal.signal(signal.SIGTERM, prev_handler)
         # The reference loop takes steps + 1 env steps; the last one starts an episode that is dropped.
