@@ -154,3 +154,18 @@ def test_describe_from_task_set_facts(capsys):
     assert main(["describe", "task=mt80", "model_size=5"]) == 0
     out = capsys.readouterr().out
     assert "5,389,930" in out and "167,936" in out and "3,156,985" in out
+
+
+def test_pixel_observations_train(tmp_path):
+    """obs=rgb: 64x64 renders with 3 stacked frames through the conv encoder; updates run and change weights."""
+    args = [*tiny_overrides(num_channels=8, latent_dim=128), "obs=rgb", "task=cartpole-swingup", "steps=503",
+            "seed_steps=501", "eval_freq=100000", "eval_episodes=1", f"work_dir={tmp_path}"]
+    trainer = OnlineTrainer(parse_overrides(args))
+    assert trainer.spec.obs_shape == (9, 64, 64)
+    before = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    result = trainer.train()
+    assert result.num_updates > 0
+    after = result.agent.model.state_dict()
+    for conv in ("encoder.2.weight", "encoder.8.weight"):  # first and last conv layers
+        assert not torch.equal(before[conv], after[conv]), conv
+    assert trainer.buffer.sample().obs.dtype == torch.uint8

@@ -80,6 +80,9 @@ def _evaluate(args: list[str]) -> int:
     set_seed(cfg.seed)
     env, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
+    if ckpt.get("official") and not agent.model.multitask:
+        # Official single-task checkpoints may carry an unused action-mask buffer (upstream PR #67).
+        ckpt["agent"]["model"].pop("action_masks", None)
     ckpt_io.check_compatible(ckpt, cfg, agent.model)
     agent.model.load_state_dict(ckpt["agent"]["model"])
     if "scale" in ckpt["agent"]:

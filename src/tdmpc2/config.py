@@ -69,6 +69,7 @@ class Config:
     obs: str = "state"
     episodic: bool | None = None  # None: on where the task can terminate (ours); reference default false
     num_envs: int = 1  # ours: vectorized collection
+    vector_backend: str = "sync"  # ours: num_envs in this process (sync) or one worker process each (async)
 
     # evaluation
     checkpoint: str | None = None
@@ -195,6 +196,7 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "model_size": (None, *MODEL_SIZES),
     "dtype": ("float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
+    "vector_backend": ("sync", "async"),
 }
 
 # (low, high, low_inclusive, high_inclusive) for numeric keys.

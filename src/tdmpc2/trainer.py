@@ -1,4 +1,5 @@
-"""Online single-task training loop (spec §6.1, §2.9) with evaluation, logging, checkpoints and resume."""
+"""Online single-task training loop (spec §6.1, §2.9) from one or N vectorized environments, with evaluation,
+logging, checkpoints and resume."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from .agent import TDMPC2
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
+from .envs.vector import make_vector_env
 from .logger import Logger
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -72,13 +74,69 @@ def evaluate(agent: TDMPC2, env, episodes: int, seed: int | None = None, video: 
     }
 
 
-class OnlineTrainer:
-    """Single-task online RL.
+class _EnvSlot:
+    """The episode in progress in one training env: the rows it will add to the buffer and what gets logged."""
 
-    Faithful to the reference loop: random actions for agent steps 0..seed_steps (inclusive), then ``seed_steps``
-    updates at once, then one update per agent step (UTD 1 per agent step); episodes enter the buffer when they
-    end; evaluation runs at the first episode boundary at or after every ``eval_freq`` agent steps (step 0
-    included). Checkpoints are written at episode boundaries every ``checkpoint_freq`` agent steps and on Ctrl-C.
+    def __init__(self, start: int) -> None:
+        self.done = True  # no episode in progress: the env is reset before its next step
+        self.ep: dict[str, list] = {}  # rows of the episode; emptied once it is in the buffer
+        self.reward = 0.0
+        self.t = 0  # steps of this env in the episode
+        self.start = start  # agent step (summed over envs) at which the episode began
+        self.wall = time.time()
+        self.updates = 0  # updates since the episode began
+        self.info: dict = {}
+        self.terminated = False
+
+    def begin(self, ep: dict[str, list], step: int) -> None:
+        self.done, self.ep, self.reward, self.t = False, ep, 0.0, 0
+        self.start, self.wall, self.updates, self.terminated = step, time.time(), 0, False
+
+    def record(self, obs: torch.Tensor, action: torch.Tensor, reward, terminated, truncated, info: dict) -> None:
+        self.ep["obs"].append(obs)
+        self.ep["action"].append(action.float())
+        self.ep["reward"].append(float(reward))
+        self.ep["terminated"].append(float(terminated))
+        self.reward += float(reward)
+        self.t += 1
+        self.info, self.terminated = info, terminated
+        self.done = terminated or truncated
+
+
+class OnlineTrainer:
+    """Single-task online RL from ``num_envs`` environments.
+
+    With one env (the default) this is the reference loop: random actions for agent steps 0..seed_steps
+    (inclusive), then ``seed_steps`` updates at once, then one update per agent step (UTD 1 per agent step);
+    episodes enter the buffer when they end; evaluation runs at the first episode boundary at or after every
+    ``eval_freq`` agent steps (step 0 included). Checkpoints are written at episode boundaries every
+    ``checkpoint_freq`` agent steps and on Ctrl-C.
+
+    With ``num_envs=N > 1`` (``vector_backend`` sync or async, see :mod:`tdmpc2.envs.vector`), env ``i`` is seeded
+    with ``seed + i`` and every vector step plans for all N observations in ONE batched ``agent.act`` call (``t0``
+    per env: an env's warm start is dropped exactly at its own episode start). ``steps`` counts agent steps summed
+    over the envs, so a vector step advances it by N and covers agent steps ``step .. step + N - 1``:
+
+    * seed phase: random actions in every vector step that starts at or before ``seed_steps``;
+    * updates (UTD as in the paper: one update per agent step, whatever N): each agent step of the vector step at
+      or after ``seed_steps`` (and at most ``steps``) gets one update, so N per vector step after the seed phase,
+      except that the first such agent step of the run gets the ``seed_steps`` pretraining updates instead (once);
+      the total is ``steps`` updates, as with one env. Updates wait until the buffer holds a full slice, i.e.
+      until the first episode of some env has ended (about N * episode_length agent steps for fixed-length tasks);
+    * each env's finished episode enters the buffer on its own, at the start of the next vector step (with its
+      own length, ``terminated`` and ``truncated`` kept apart), and gets its own train.csv row (column ``env``);
+    * evaluation (single env, ``eval_env``) runs at the first vector step at or after every ``eval_freq`` agent
+      steps, without waiting for episode boundaries (the envs share none), and keeps the training envs' warm
+      starts; an evaluation due at the last multiple of ``eval_freq`` runs after the loop if no vector step
+      started at or after it.
+
+    Checkpoints with N > 1: the envs are never all between episodes, so a checkpoint at agent step ``s`` (a vector
+    step start, the first at or after each ``checkpoint_freq``, and on Ctrl-C the start of the interrupted vector
+    step) stores every episode finished by ``s`` and drops the episodes in progress; ``step``, updates, evals and
+    logs are all those at ``s`` (nothing rewinds, so UTD and logs stay exact across a resume) and the transitions
+    of the dropped partial episodes, counted in ``s`` but not stored, are recorded as ``unstored_steps``. A resumed
+    run resets every env. (With one env, a Ctrl-C checkpoint instead rewinds to the start of the interrupted
+    episode, as before; that is consistent there because nothing is logged mid-episode.)
     """
 
     def __init__(self, cfg: Config) -> None:
@@ -86,11 +144,13 @@ class OnlineTrainer:
             raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task (multitask "
                               "training from the mt30/mt80 datasets is offline)")
         self.cfg = cfg
+        self.num_envs = cfg.num_envs
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
         set_seed(cfg.seed)
-        self.env, self.spec = make_env(cfg)
-        self.env.action_space.seed(cfg.seed)
+        # Env i: make_env seed and action-space seed cfg.seed + i (N = 1: exactly the single env of before).
+        self.envs = make_vector_env(cfg)
+        self.spec = self.envs.spec
         # A separate evaluation env, so evaluations do not perturb the training episode stream.
         self.eval_env, _ = make_env(cfg, seed=cfg.seed + 1_000_003)
         self.agent = TDMPC2(cfg, self.spec)
@@ -113,17 +173,31 @@ class OnlineTrainer:
         if resume_step is not None:
             self.logger.info(f"resumed from {self.ckpt_path} at agent step {self.step:,} "
                              f"({self.num_updates:,} updates, {self.buffer.num_stored_episodes} stored episodes)")
+        if self.num_envs > 1:
+            self.logger.info(f"collecting from {self.num_envs} {cfg.vector_backend} envs (seeds {cfg.seed}.."
+                             f"{cfg.seed + self.num_envs - 1}); steps count agent steps over all envs")
+            if not self.spec.can_terminate and self.seed_steps < self.num_envs * L:
+                self.logger.info(f"note: the first episodes end after {self.num_envs * L:,} agent steps "
+                                 f"({self.num_envs} envs x {L}); updates start then, not at seed_steps="
+                                 f"{self.seed_steps:,}")
+
+    @property
+    def env(self):
+        """The first training env (sync backend), for code written against the single-env trainer."""
+        return self.envs.envs[0]
 
     # -- checkpoints -----------------------------------------------------------------------------------------
-    def _trainer_state(self, step: int) -> dict:
+    def _trainer_state(self, step: int, unstored_steps: int = 0) -> dict:
         return {
             "step": step, "episodes": self.episodes, "num_updates": self.num_updates,
             "elapsed": self.elapsed_before + time.time() - self._t0, "evals": self.evals,
+            # With N > 1 envs: agent steps counted in `step` whose (partial) episodes the checkpoint drops.
+            "num_envs": self.num_envs, "unstored_steps": unstored_steps,
         }
 
-    def save(self, step: int) -> None:
+    def save(self, step: int, unstored_steps: int = 0) -> None:
         state = ckpt_io.make_checkpoint(
-            self.agent, self._trainer_state(step), self.buffer if self.cfg.save_buffer else None
+            self.agent, self._trainer_state(step, unstored_steps), self.buffer if self.cfg.save_buffer else None
         )
         ckpt_io.atomic_save(state, self.ckpt_path)
 
@@ -145,7 +219,11 @@ class OnlineTrainer:
 
     def _eval(self, step: int) -> None:
         video: list | None = [] if self.cfg.save_video else None
+        # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
+        # training envs, which are mid-episode when N > 1.
+        warm_start = self.agent._prev_mean
         metrics = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes, video=video)
+        self.agent._prev_mean = warm_start
         row = {"agent_step": step, "episode": self.episodes, **metrics, "elapsed_time": self._elapsed()}
         self.evals.append(row)
         self.logger.log_eval(row)
@@ -153,6 +231,12 @@ class OnlineTrainer:
             from .video import save_video
 
             save_video(video, self.run_dir / "videos" / f"eval_{step}.mp4")
+
+    def _next_eval_step(self) -> int:
+        """The first eval_freq multiple not yet evaluated (0 for a fresh run; after the last eval on resume)."""
+        if not self.evals:
+            return 0
+        return (max(e["agent_step"] for e in self.evals) // self.cfg.eval_freq + 1) * self.cfg.eval_freq
 
     def _new_episode(self, obs: np.ndarray) -> dict[str, list]:
         a_nan = np.full(self.spec.action_dim, np.nan, dtype=np.float32)
@@ -167,105 +251,133 @@ class OnlineTrainer:
             "terminated": torch.tensor(ep["terminated"], dtype=torch.float32),
         }
 
+    def _unstored_steps(self, slots: list[_EnvSlot], step: int) -> int:
+        """Agent steps before ``step`` in episodes not (yet) in the buffer: what a checkpoint at ``step`` drops."""
+        return sum((step - s.start) // self.num_envs for s in slots if s.ep) if self.num_envs > 1 else 0
+
     def train(self) -> TrainResult:
-        cfg, agent = self.cfg, self.agent
+        cfg, agent, envs, N = self.cfg, self.agent, self.envs, self.num_envs
         self._t0 = time.time()
         interrupted = False
         prev_handler = signal.getsignal(signal.SIGTERM)
         # SIGTERM (e.g. a job scheduler) is handled like Ctrl-C: save a checkpoint, then stop.
         signal.signal(signal.SIGTERM, _raise_interrupt)
         step = self.step
-        episode_start = step
-        done, eval_next = True, False
-        ep: dict[str, list] = {}
-        ep_metrics: list[dict[str, torch.Tensor]] = []
-        ep_reward, t, obs = 0.0, 0, None
-        ep_t0, ep_updates = time.time(), 0
-        info: dict = {}
-        terminated, first_reset = False, True
+        slots = [_EnvSlot(step) for _ in range(N)]
+        next_eval = self._next_eval_step()
+        # Checkpoint opportunities: episode boundaries with one env, every vector step with N > 1.
+        last_opportunity = step
+        metrics: list[dict[str, torch.Tensor]] = []  # of the updates since the last train.csv row
+        first_reset = True
         try:
             while step <= cfg.steps:
-                if step % cfg.eval_freq == 0:
-                    eval_next = True
-                if done:
-                    if eval_next:
-                        # Skip the evaluation a resumed run already has for this step.
-                        if not any(e["agent_step"] == step for e in self.evals):
-                            self._eval(step)
-                        eval_next = False
-                    if step > episode_start and ep:
-                        self.buffer.add(self._finish_episode(ep))
+                ended = [i for i, s in enumerate(slots) if s.done]
+                if step >= next_eval and (N > 1 or ended):
+                    self._eval(step)
+                    next_eval = (step // cfg.eval_freq + 1) * cfg.eval_freq
+                finished = [i for i in ended if slots[i].ep and step > slots[i].start]
+                if finished:
+                    means = _metric_means(metrics)
+                    metrics = []
+                    for i in finished:
+                        self.buffer.add(self._finish_episode(slots[i].ep))
+                        slots[i].ep = {}
                         self.episodes += 1
-                        self._log_episode(step, ep_reward, t, info, terminated, ep_metrics,
-                                          time.time() - ep_t0, ep_updates)
-                        if cfg.save_agent and (step // cfg.steps_per_checkpoint
-                                               > episode_start // cfg.steps_per_checkpoint):
-                            self.save(step)
-                    # Seed the first reset of this (possibly resumed) process; later resets continue its RNG.
-                    obs, _ = self.env.reset(seed=cfg.seed + self.episodes if first_reset else None)
+                        self._log_episode(step, slots[i], means, env=i if N > 1 else None)
+                if finished or N > 1:
+                    if cfg.save_agent and (step // cfg.steps_per_checkpoint
+                                           > last_opportunity // cfg.steps_per_checkpoint):
+                        self.save(step, self._unstored_steps(slots, step))
+                    last_opportunity = step
+                if ended:
+                    # Seed the first reset of this (possibly resumed) process; later resets continue each env's RNG.
+                    seeds = [cfg.seed + i + self.episodes if first_reset else None for i in ended]
                     first_reset = False
-                    ep, ep_metrics, ep_reward, t = self._new_episode(obs), [], 0.0, 0
-                    episode_start, ep_t0, ep_updates = step, time.time(), 0
-                    terminated = False
+                    for i, obs in zip(ended, envs.reset(ended, seeds), strict=True):
+                        slots[i].begin(self._new_episode(obs), step)
                 if step <= self.seed_steps and self.num_updates == 0:
-                    action = torch.from_numpy(self.env.action_space.sample()).float()
+                    actions = [torch.from_numpy(a).float() for a in envs.sample_actions()]
                 else:
-                    action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0)[0]
-                obs, reward, terminated, truncated, info = self.env.step(action.numpy())
-                if terminated and not agent.episodic:
-                    raise RuntimeError(
-                        f"task {cfg.task} terminated at step {t + 1} of an episode but episodic=false: "
-                        "rerun with episodic=true (termination head and termination-aware targets)"
-                    )
-                ep["obs"].append(to_tensor(obs))
-                ep["action"].append(action.float())
-                ep["reward"].append(float(reward))
-                ep["terminated"].append(float(terminated))
-                ep_reward += float(reward)
-                t += 1
-                done = terminated or truncated
-                if step >= self.seed_steps and self.buffer.can_sample():
-                    n = self.seed_steps if self.num_updates == 0 else 1
+                    obs = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
+                    t0 = torch.tensor([s.t == 0 for s in slots])  # (N,): warm start except at an env's first step
+                    actions = list(agent.act(obs, t0=t0))  # one batched planning call for all envs
+                for i, (s, action, result) in enumerate(zip(slots, actions, envs.step([a.numpy() for a in actions]),
+                                                            strict=True)):
+                    obs, reward, terminated, truncated, info = result
+                    if terminated and not agent.episodic:
+                        raise RuntimeError(
+                            f"task {cfg.task} terminated at step {s.t + 1} of an episode"
+                            f"{f' (env {i})' if N > 1 else ''} but episodic=false: rerun with episodic=true "
+                            "(termination head and termination-aware targets)"
+                        )
+                    s.record(to_tensor(obs), action, reward, terminated, truncated, info)
+                # UTD 1 per agent step: each of this vector step's agent steps step..step+N-1 at or after
+                # seed_steps (and at most steps) gets one update; the first of the run gets the seed_steps
+                # pretraining updates instead. Steps taken before the buffer can sample get none (as the reference).
+                counted = min(step + N, cfg.steps + 1) - max(step, self.seed_steps)
+                if counted > 0 and self.buffer.can_sample():
+                    pretrain = self.num_updates == 0 and self.seed_steps > 0
+                    n = self.seed_steps + counted - 1 if pretrain else counted
                     for _ in range(n):
-                        ep_metrics.append(agent.update(self.buffer.sample()))
+                        metrics.append(agent.update(self.buffer.sample()))
                     self.num_updates += n
-                    ep_updates += n
-                step += 1
+                    for s in slots:
+                        s.updates += n
+                step += N
                 self.logger.progress(step, f"| episodes {self.episodes} | updates {self.num_updates:,}")
+            if N > 1 and next_eval <= cfg.steps:
+                # The last eval_freq multiple fell inside the last vector step (N does not divide steps).
+                self._eval(cfg.steps)
         except KeyboardInterrupt:
             interrupted = True
-            # The partial episode is dropped; the checkpoint resumes at the start of that episode.
+            # One env: the partial episode is dropped and the checkpoint resumes at the start of that episode.
+            # N > 1: the checkpoint is at the start of the interrupted vector step; partial episodes are dropped.
+            saved = slots[0].start if N == 1 else min(step, cfg.steps)
             if cfg.save_agent:
-                self.save(episode_start)
+                self.save(saved, self._unstored_steps(slots, saved))
             self.logger.info(f"\ninterrupted at agent step {step:,}; checkpoint written at step "
-                             f"{episode_start:,}: rerun the same command with resume=true to continue")
+                             f"{saved:,}: rerun the same command with resume=true to continue")
         except BaseException:
             self.logger.close()
             raise
         finally:
             signal.signal(signal.SIGTERM, prev_handler)
-        # The reference loop takes steps + 1 env steps; the last one starts an episode that is dropped.
+            envs.close()
+        # The reference loop takes steps + 1 env steps; the last one starts an episode that is dropped (with N > 1
+        # envs, the last vector step's agent steps beyond steps are dropped likewise).
         step = min(step, cfg.steps)
         if not interrupted and cfg.save_agent:
-            self.save(step)
+            self.save(step, self._unstored_steps(slots, step))
             ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._trainer_state(step)),
                                 self.run_dir / "models" / "final.pt")
         self.logger.close()
         return TrainResult(agent, step, self.num_updates, self.episodes, self.evals,
                            self.run_dir, interrupted)
 
-    def _log_episode(self, step, ep_reward, length, info, terminated, metrics, wall, n_updates) -> None:
-        row = {"agent_step": step, "episode": self.episodes, "episode_reward": ep_reward,
-               "episode_success": float(info.get("success", 0.0)), "episode_length": length,
-               "episode_terminated": float(bool(terminated)), "num_updates": self.num_updates,
-               "agent_steps_per_second": length / max(wall, 1e-9),
-               "updates_per_second": n_updates / max(wall, 1e-9), "elapsed_time": self._elapsed()}
-        if metrics:
-            # One host sync per episode, not per update: stack on device, then read back.
-            keys = list(metrics[0])
-            means = torch.stack([torch.stack([m[k].float() for m in metrics]).mean() for k in keys]).tolist()
-            row.update(dict(zip(keys, means, strict=True)))
+    def _log_episode(self, step: int, slot: _EnvSlot, means: dict[str, float], env: int | None) -> None:
+        wall = max(time.time() - slot.wall, 1e-9)
+        row: dict = {"agent_step": step, "episode": self.episodes}
+        if env is not None:
+            row["env"] = env
+        row.update({
+            "episode_reward": slot.reward, "episode_success": float(slot.info.get("success", 0.0)),
+            "episode_length": slot.t, "episode_terminated": float(bool(slot.terminated)),
+            "num_updates": self.num_updates,
+            # Over all envs: during this episode's t vector steps the N envs took N * t agent steps.
+            "agent_steps_per_second": self.num_envs * slot.t / wall,
+            "updates_per_second": slot.updates / wall, "elapsed_time": self._elapsed(),
+        })
+        row.update(means)
         self.logger.log_train(row)
+
+
+def _metric_means(metrics: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Mean of each update metric; one host sync for all of them (stack on device, then read back)."""
+    if not metrics:
+        return {}
+    keys = list(metrics[0])
+    means = torch.stack([torch.stack([m[k].float() for m in metrics]).mean() for k in keys]).tolist()
+    return dict(zip(keys, means, strict=True))
 
 
 def _raise_interrupt(signum, frame) -> None:

@@ -1,0 +1,39 @@
+"""Throughput benchmark: runs ``tdmpc2 bench`` for model sizes and compute settings in one process each, and prints
+a Markdown table (ms per planning call and per update, GFLOP per call, achieved GFLOP/s and its fraction of the
+measured matmul peak, estimated agent steps/s, peak memory).
+
+    python benchmarks/throughput.py --sizes 1 5 --settings "" "dtype=bfloat16" --repeats 7
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--task", default="cartpole-swingup")
+    p.add_argument("--sizes", nargs="+", type=int, default=[1, 5])
+    p.add_argument("--settings", nargs="+", default=["", "dtype=bfloat16"])
+    p.add_argument("--repeats", type=int, default=7)
+    args = p.parse_args()
+    print("| model_size | setting | plan ms | update ms | plan GFLOP | update GFLOP | plan GFLOP/s (% of peak) "
+          "| update GFLOP/s | est. agent steps/s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for size in args.sizes:
+        for setting in args.settings:
+            cmd = [sys.executable, "-m", "tdmpc2", "bench", f"task={args.task}", f"model_size={size}",
+                   f"repeats={args.repeats}", *setting.split()]
+            r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+            peak = r["matmul_peak_gflops"]["bfloat16" if "bfloat16" in setting else "float32"]
+            print(f"| {size} | {setting or 'float32 eager'} | {r['plan_ms']:.0f} | {r['update_ms']:.0f} | "
+                  f"{r['plan_gflop']:.1f} | {r['update_gflop']:.1f} | {r['plan_gflops_per_s']:.0f} "
+                  f"({100 * r['plan_gflops_per_s'] / peak:.0f}%) | {r['update_gflops_per_s']:.0f} | "
+                  f"{r['est_agent_steps_per_s']:.2f} | {r['peak_rss_mb']:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
