@@ -9,5 +9,5 @@ PY=${PYTHON:-python3.11}
 .venv/bin/python -m pip install -q -U pip
 .venv/bin/python -m pip install -q -c constraints.txt -e .
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-exec .venv/bin/tdmpc2 train task=cartpole-balance model_size=1 steps=4000 seed_steps=1000 \
-    eval_freq=1000 eval_episodes=2 exp_name=quickstart "$@"
+exec .venv/bin/tdmpc2 train task=cartpole-balance model_size=1 steps=3000 seed_steps=1000 \
+    eval_freq=1000 eval_episodes=1 exp_name=quickstart "$@"
