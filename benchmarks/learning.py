@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> None:
 
 def report(args: argparse.Namespace) -> None:
     out = Path(args.out)
-    lines = ["| task | seed | frames | our reward | reference TD-MPC2 at same frames (seeds) | inside spread |",
+    lines = ["| task | seed | frames | our reward (last eval) | reference TD-MPC2 seeds | within/above spread |",
              "|---|---|---|---|---|---|"]
     for task_dir in sorted(p for p in out.iterdir() if p.is_dir()):
         task = task_dir.name
@@ -76,9 +76,23 @@ def report(args: argparse.Namespace) -> None:
             pts = [(int(float(r["step"])), float(r["episode_reward"])) for r in rows]
             curves[seed_dir.name] = pts
             frames, ours = pts[-1]
-            refs = [interp(c, frames) for c in ref.values()]
-            inside = "yes" if (refs and min(refs) <= ours <= max(refs)) or (refs and ours > max(refs)) else "no"
-            ref_s = ", ".join(f"{r:.0f}" for r in refs) if refs else "n/a"
+            # The published curves have a point every 100k frames: compare only at (near) a published point;
+            # a linear interpolation between 0 and 100k frames would be invented data.
+            published = sorted({x for c in ref.values() for x, _ in c})
+            near = [x for x in published if abs(x - frames) <= 0.05 * max(x, 1)]
+            if ref and near:
+                refs = [interp(c, near[0]) for c in ref.values()]
+                ref_s = ", ".join(f"{r:.0f}" for r in refs) + f" (at {near[0]:,})"
+                inside = "yes" if ours >= min(refs) else "no"
+            elif ref:
+                nxt = next((x for x in published if x > frames), None)
+                refs0 = [interp(c, 0) for c in ref.values()]
+                refs1 = [interp(c, nxt) for c in ref.values()] if nxt is not None else []
+                ref_s = (f"at 0: {', '.join(f'{r:.0f}' for r in refs0)}; at {nxt:,}: "
+                         f"{', '.join(f'{r:.0f}' for r in refs1)}")
+                inside = "not comparable yet"
+            else:
+                ref_s, inside = "n/a", "n/a"
             lines.append(f"| {task} | {seed_dir.name} | {frames:,} | {ours:.1f} | {ref_s} | {inside} |")
         _plot(task, curves, out / f"{task}.png")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
