@@ -58,7 +58,7 @@ def test_bf16_planner_matches_float32():
     a_ref = ref.act(obs, t0=True, eval_mode=True)
     torch.manual_seed(1)
     a_fast = fast.act(obs, t0=True, eval_mode=True)
-    assert torch.allclose(ref._prev_mean, fast._prev_mean.float(), atol=0.15)
+    assert torch.allclose(ref.plan_mean, fast.plan_mean.float(), atol=0.15)
     assert a_fast.abs().max() <= 1 and a_ref.shape == a_fast.shape
 
 

@@ -97,6 +97,15 @@ class TDMPC2:
             self._plan_fn = torch.compile(self.planner.plan)
 
     # -- acting ----------------------------------------------------------------------------------------------
+    @property
+    def plan_mean(self) -> torch.Tensor:
+        """(H, N, A) MPPI means of the last planning call, the warm start of the next one."""
+        return self._prev_mean
+
+    @plan_mean.setter
+    def plan_mean(self, value: torch.Tensor) -> None:
+        self._prev_mean = value
+
     def _task_discount(self, task: torch.Tensor | None, n_dims: int) -> torch.Tensor | float:
         if isinstance(self.discount, torch.Tensor) and task is not None:
             return self.discount[task].view(-1, *([1] * (n_dims - 1)))

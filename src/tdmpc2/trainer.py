@@ -221,9 +221,9 @@ class OnlineTrainer:
         video: list | None = [] if self.cfg.save_video else None
         # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
         # training envs, which are mid-episode when N > 1.
-        warm_start = self.agent._prev_mean
+        warm_start = self.agent.plan_mean
         metrics = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes, video=video)
-        self.agent._prev_mean = warm_start
+        self.agent.plan_mean = warm_start
         row = {"agent_step": step, "episode": self.episodes, **metrics, "elapsed_time": self._elapsed()}
         self.evals.append(row)
         self.logger.log_eval(row)
