@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Create the environment and run the main job: a short TD-MPC2 training run on DMControl cartpole-balance with the
-# 1M-parameter model, on the CPU (or a GPU when present). Evaluation returns rise within about 20 minutes on a laptop.
+# 1M-parameter model, on the CPU (or a GPU when present). See BENCHMARKS.md ("Main job") for the measured curve/time.
 # Extra key=value arguments are passed on (e.g. resume=true, device=cpu, dtype=bfloat16).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,5 +9,5 @@ PY=${PYTHON:-python3.11}
 .venv/bin/python -m pip install -q -U pip
 .venv/bin/python -m pip install -q -c constraints.txt -e .
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-exec .venv/bin/tdmpc2 train task=cartpole-balance model_size=1 steps=3000 seed_steps=1000 \
+exec .venv/bin/tdmpc2 train task=cartpole-balance model_size=1 steps=6000 \
     eval_freq=1000 eval_episodes=1 exp_name=quickstart "$@"
