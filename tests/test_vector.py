@@ -86,10 +86,7 @@ def rows(path: Path) -> list[dict]:
 
 
 def stored_episodes(buffer: ReplayBuffer) -> list[dict[str, torch.Tensor]]:
-    """The episodes held by ``buffer``, oldest first, each as its rows."""
-    order = np.argsort(buffer._ids)
-    return [{k: v[buffer._starts[i]:buffer._starts[i] + buffer._lens[i]] for k, v in buffer._data.items()}
-            for i in order]
+    return buffer.episodes()
 
 
 def check_staggered_episode(ep: dict[str, torch.Tensor]) -> int:

@@ -76,6 +76,13 @@ class ReplayBuffer:
         self.num_rows_added += n
         self._cursor = hi
 
+    def episodes(self) -> list[dict[str, torch.Tensor]]:
+        """The stored episodes, oldest first, each as a dict of its T+1 rows (views into the storage)."""
+        if self._data is None:
+            return []
+        return [{k: v[self._starts[i]:self._starts[i] + self._lens[i]] for k, v in self._data.items()}
+                for i in np.argsort(self._ids)]
+
     def can_sample(self) -> bool:
         return bool((self._lens >= self.horizon + 1).any())
 
