@@ -5,6 +5,7 @@ Usage::
     python benchmarks/learning.py run --tasks cartpole-balance cup-catch --frames 100000 --seeds 1 \
         --out benchmarks/results/cpu -- model_size=1 eval_episodes=2 eval_freq=2500
     python benchmarks/learning.py report --out benchmarks/results/cpu
+    python benchmarks/learning.py compare benchmarks/results/cpu benchmarks/results/cpu-fast
 
 ``run`` trains each (task, seed) with ``tdmpc2 train`` (extra ``key=value`` after ``--``) into
 ``<out>/<task>/<seed>/`` (resumable: rerun the same command). ``report`` writes ``<out>/summary.md`` (our last
@@ -56,16 +57,35 @@ def run(args: argparse.Namespace) -> None:
             subprocess.run(cmd, check=True)
 
 
+SUCCESS_PREFIXES = ("mw-", "myo-", "pick-", "stack-", "lift-", "turn-")
+
+
+def metric_for(task: str) -> str:
+    """The published curves report success for Meta-World, MyoSuite and ManiSkill, and return elsewhere."""
+    return "success" if task.startswith(SUCCESS_PREFIXES) else "reward"
+
+
+def task_dirs(out: Path) -> list[tuple[str, Path]]:
+    """(task, directory) for every task under ``out``; a task dir holds seed dirs with an eval.csv. Task names may
+    contain a slash (gym/Hopper-v5), so the search goes one level deeper."""
+    found = []
+    for p in sorted(out.rglob("eval.csv")):
+        task_dir = p.parent.parent
+        if task_dir not in [d for _, d in found]:
+            found.append((str(task_dir.relative_to(out)), task_dir))
+    return found
+
+
 def report(args: argparse.Namespace) -> None:
     out = Path(args.out)
-    lines = ["| task | seed | frames | our reward (last eval) | reference TD-MPC2 seeds | within/above spread |",
-             "|---|---|---|---|---|---|"]
-    for task_dir in sorted(p for p in out.iterdir() if p.is_dir()):
-        task = task_dir.name
+    lines = ["| task | metric | seed | frames | ours (last eval) | best eval | reference TD-MPC2 seeds "
+             "| within/above spread |", "|---|---|---|---|---|---|---|---|"]
+    for task, task_dir in task_dirs(out):
+        metric = metric_for(task)
         ref_path = REFERENCE / "tdmpc2" / f"{task}.csv"
-        ref = read_curve(ref_path) if ref_path.is_file() else {}
+        ref = read_curve(ref_path, metric) if ref_path.is_file() else {}
         curves = {}
-        for seed_dir in sorted(task_dir.iterdir()):
+        for seed_dir in sorted(d for d in task_dir.iterdir() if d.is_dir()):
             eval_csv = seed_dir / "eval.csv"
             if not eval_csv.is_file():
                 continue
@@ -73,33 +93,68 @@ def report(args: argparse.Namespace) -> None:
                 rows = list(csv.DictReader(f))
             if not rows:
                 continue
-            pts = [(int(float(r["step"])), float(r["episode_reward"])) for r in rows]
+            pts = [(int(float(r["step"])), float(r[f"episode_{metric}"])) for r in rows]
             curves[seed_dir.name] = pts
             frames, ours = pts[-1]
+            best = max(v for _, v in pts)
+            fmt = (lambda v: f"{v:.2f}") if metric == "success" else (lambda v: f"{v:.0f}")
             # The published curves have a point every 100k frames: compare only at (near) a published point;
             # a linear interpolation between 0 and 100k frames would be invented data.
             published = sorted({x for c in ref.values() for x, _ in c})
             near = [x for x in published if abs(x - frames) <= 0.05 * max(x, 1)]
             if ref and near:
                 refs = [interp(c, near[0]) for c in ref.values()]
-                ref_s = ", ".join(f"{r:.0f}" for r in refs) + f" (at {near[0]:,})"
+                ref_s = ", ".join(fmt(r) for r in refs) + f" (at {near[0]:,})"
                 inside = "yes" if ours >= min(refs) else "no"
             elif ref:
                 nxt = next((x for x in published if x > frames), None)
                 refs0 = [interp(c, 0) for c in ref.values()]
                 refs1 = [interp(c, nxt) for c in ref.values()] if nxt is not None else []
-                ref_s = (f"at 0: {', '.join(f'{r:.0f}' for r in refs0)}; at {nxt:,}: "
-                         f"{', '.join(f'{r:.0f}' for r in refs1)}")
+                ref_s = f"at 0: {', '.join(fmt(r) for r in refs0)}; at {nxt:,}: {', '.join(fmt(r) for r in refs1)}"
                 inside = "not comparable yet"
             else:
-                ref_s, inside = "n/a", "n/a"
-            lines.append(f"| {task} | {seed_dir.name} | {frames:,} | {ours:.1f} | {ref_s} | {inside} |")
-        _plot(task, curves, out / f"{task}.png")
+                ref_s, inside = "n/a (no published curve)", "n/a"
+            lines.append(f"| {task} | {metric} | {seed_dir.name} | {frames:,} | {fmt(ours)} | {fmt(best)} | {ref_s} "
+                         f"| {inside} |")
+        _plot(task, metric, curves, out / f"{task.replace('/', '_')}.png")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
-def _plot(task: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> None:
+def read_runs(task_dir: Path, metric: str) -> dict[str, dict[int, float]]:
+    """{seed: {frames: value}} from every seed directory of a task."""
+    runs = {}
+    for seed_dir in sorted(d for d in task_dir.iterdir() if d.is_dir()):
+        eval_csv = seed_dir / "eval.csv"
+        if eval_csv.is_file():
+            with open(eval_csv) as f:
+                runs[seed_dir.name] = {int(float(r["step"])): float(r[f"episode_{metric}"]) for r in csv.DictReader(f)}
+    return runs
+
+
+def compare(args: argparse.Namespace) -> None:
+    """Two settings side by side (e.g. float32 eager vs the fast path) at the frames both have evaluated:
+    per-seed values, then mean and range over seeds; same-learning means the ranges overlap."""
+    a_root, b_root = Path(args.a), Path(args.b)
+    b_tasks = dict(task_dirs(b_root))
+    lines = [f"| task | frames | {a_root.name}: per seed | mean | {b_root.name}: per seed | mean |",
+             "|---|---|---|---|---|---|"]
+    for task, a_dir in task_dirs(a_root):
+        if task not in b_tasks:
+            continue
+        metric = metric_for(task)
+        ra, rb = read_runs(a_dir, metric), read_runs(b_tasks[task], metric)
+        frames = sorted(set().union(*(r.keys() for r in ra.values())) & set().union(*(r.keys() for r in rb.values())))
+        for x in frames:
+            va = [r[x] for r in ra.values() if x in r]
+            vb = [r[x] for r in rb.values() if x in r]
+            f = ".2f" if metric == "success" else ".0f"
+            lines.append(f"| {task} | {x:,} | {', '.join(format(v, f) for v in va)} | {format(sum(va) / len(va), f)} | "
+                         f"{', '.join(format(v, f) for v in vb)} | {format(sum(vb) / len(vb), f)} |")
+    print("\n".join(lines))
+
+
+def _plot(task: str, metric: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> None:
     try:
         import matplotlib
 
@@ -115,13 +170,13 @@ def _plot(task: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> 
         ref_path = REFERENCE / algo / f"{task}.csv"
         if not ref_path.is_file():
             continue
-        for i, curve in enumerate(read_curve(ref_path).values()):
+        for i, curve in enumerate(read_curve(ref_path, metric).values()):
             pts = [(x, y) for x, y in curve if x <= max(xmax * 1.5, 200_000)]
             ax.plot(*zip(*pts, strict=True), color=color, alpha=0.35, label=f"{algo} (published)" if i == 0 else None)
     for seed, pts in curves.items():
         ax.plot(*zip(*pts, strict=True), color="black", marker="o", label=f"ours, seed {seed}")
     ax.set_xlabel("environment frames")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel("success rate" if metric == "success" else "episode return")
     ax.set_title(task)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -144,9 +199,12 @@ def main() -> None:
     r.add_argument("--out", default="benchmarks/results/cpu")
     rep = sub.add_parser("report")
     rep.add_argument("--out", default="benchmarks/results/cpu")
+    cmp = sub.add_parser("compare", help="two result directories side by side at common frames")
+    cmp.add_argument("a")
+    cmp.add_argument("b")
     args = p.parse_args(argv)
     args.overrides = overrides
-    run(args) if args.command == "run" else report(args)
+    {"run": run, "report": report, "compare": compare}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -78,6 +78,46 @@ def test_bf16_update_matches_float32():
     assert torch.allclose(w_ref, w_fast, atol=1e-3)
 
 
+def test_compiled_update_and_plan_match_eager():
+    """compile=true: the same losses, weights and plan as eager float32, with no graph breaks and no recompiles
+    across calls (so the hot paths stay free of host syncs and Python branching on tensor values)."""
+    from torch._dynamo.utils import counters
+    from torch._inductor import config as inductor_config
+
+    torch._dynamo.reset()
+    counters.clear()
+    torch.manual_seed(0)
+    eager = TDMPC2(parse_overrides(tiny_overrides()), SPEC)
+    comp = TDMPC2(parse_overrides(tiny_overrides(compile="true")), SPEC)
+    comp.load_state_dict(eager.state_dict())
+    for layer in (*eager.model.Qs.layers, eager.model.reward[-1]):
+        torch.nn.init.normal_(layer.weight, std=0.05)
+    comp.model.load_state_dict(eager.model.state_dict())
+    b = Batch(obs=torch.randn(4, 8, 5), action=torch.rand(3, 8, 1) * 2 - 1, reward=torch.rand(3, 8, 1),
+              terminated=torch.zeros(3, 8, 1))
+    obs = torch.randn(1, 5)
+    # fallback_random: inductor draws random numbers with ATen's generator, so both paths see the same samples.
+    with inductor_config.patch(fallback_random=True):
+        for i in range(3):
+            torch.manual_seed(10 + i)
+            m_eager = eager.update(b)
+            torch.manual_seed(10 + i)
+            m_comp = comp.update(b)
+            for key in ("consistency_loss", "reward_loss", "value_loss", "total_loss", "pi_loss", "pi_scale"):
+                assert m_comp[key].item() == pytest.approx(m_eager[key].item(), rel=1e-4, abs=1e-5), (i, key)
+            torch.manual_seed(20 + i)
+            a_eager = eager.act(obs, t0=i == 0)
+            torch.manual_seed(20 + i)
+            a_comp = comp.act(obs, t0=i == 0)
+            assert torch.allclose(a_comp, a_eager, atol=1e-4), i
+            assert torch.allclose(comp.plan_mean, eager.plan_mean, atol=1e-4), i
+    for pe, pc in zip(eager.model.parameters(), comp.model.parameters(), strict=True):
+        assert torch.allclose(pe, pc, atol=1e-5)
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    # t0 True then False is one tensor-valued input: no recompile (3 frames: model loss, pi loss, plan).
+    assert counters["stats"]["unique_graphs"] <= 3, dict(counters["stats"])
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():

@@ -89,12 +89,25 @@ class TDMPC2:
             torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.dtype == "bfloat16"
             else contextlib.nullcontext()
         )
-        self._update_fn = self._update
+        # The compiled regions are the loss computations (forward, and through AOTAutograd the backward); the
+        # optimizer steps, gradient clipping and the EMA stay eager: they are single fused/foreach kernels already,
+        # and Tensor.backward() / Optimizer.step() inside a compiled function only cause graph breaks.
+        self._model_loss_fn = self._model_loss
+        self._pi_loss_fn = self._pi_loss
         self._plan_fn = self.planner.plan
+        self._cudagraphs = cfg.compile and self.device.type == "cuda"
         if cfg.compile:
-            self._update_fn = torch.compile(self._update, mode="reduce-overhead" if self.device.type == "cuda"
-                                            else None)
-            self._plan_fn = torch.compile(self.planner.plan)
+            if self.device.type == "cuda":
+                # CUDA graphs remove the launch overhead of the many small kernels.
+                opts: dict = dict(mode="reduce-overhead")
+            else:
+                # On the CPU the Python wrapper that launches the fused kernels costs about a third of a planning
+                # call (hundreds of small kernels); inductor's C++ wrapper removes it: model_size=1 planning
+                # 77 -> 51 ms (BENCHMARKS.md), at the price of a longer first compile (cached across runs).
+                opts = dict(options={"cpp_wrapper": True})
+            self._model_loss_fn = torch.compile(self._model_loss, **opts)
+            self._pi_loss_fn = torch.compile(self._pi_loss, **opts)
+            self._plan_fn = torch.compile(self.planner.plan, **opts)
 
     # -- acting ----------------------------------------------------------------------------------------------
     @property
@@ -136,9 +149,13 @@ class TDMPC2:
                 if self._prev_mean.shape[1] != n:
                     self._prev_mean = torch.zeros(self.cfg.horizon, n, self.spec.action_dim, device=self.device)
                 noise_free = eval_mode and not self.cfg.eval_noise
-                action, self._prev_mean = self._plan_fn(
+                if self._cudagraphs:
+                    torch.compiler.cudagraph_mark_step_begin()
+                action, mean = self._plan_fn(
                     self.model, z, self._prev_mean, t0, self._task_discount(task, 3), task, noise_free
                 )
+                # A copy: CUDA-graph outputs are overwritten by the next replay, and the mean is the next input.
+                self._prev_mean = mean.clone() if self._cudagraphs else mean
             else:
                 action, info = self.model.pi(z, task)
                 if eval_mode:
@@ -147,16 +164,52 @@ class TDMPC2:
 
     # -- learning --------------------------------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        """One world-model and policy update on a batch; returns detached metric tensors (no host sync)."""
-        batch = batch.to(self.device)
-        if self.device.type == "cuda" and self.cfg.compile:
-            torch.compiler.cudagraph_mark_step_begin()
-        return self._update_fn(batch.obs, batch.action, batch.reward, batch.terminated, batch.task)
+        """One world-model and policy update on a batch; returns detached metric tensors (no host sync).
 
-    def _update(
+        Steps (spec §2.5): TD targets, world-model losses, clipped Adam step; policy loss on the detached latents,
+        its clipped Adam step; EMA of the target Qs.
+        """
+        batch = batch.to(self.device)
+        cfg, model = self.cfg, self.model
+        if self._cudagraphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        model.train()
+        total_loss, zs, metrics = self._model_loss_fn(
+            batch.obs, batch.action, batch.reward, batch.terminated, batch.task
+        )
+        total_loss.backward()
+        metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm).detach()
+        self.optim.step()
+        self.optim.zero_grad(set_to_none=True)
+
+        if self._cudagraphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        pi_loss, new_scale, pi_metrics = self._pi_loss_fn(zs.detach(), batch.task, self.scale.value)
+        pi_loss.backward()
+        pi_metrics["pi_grad_norm"] = torch.nn.utils.clip_grad_norm_(
+            model.pi_net.parameters(), cfg.grad_clip_norm
+        ).detach()
+        self.pi_optim.step()
+        self.pi_optim.zero_grad(set_to_none=True)
+        if model.multitask:
+            # Deviation from the reference (documented, spec §2.5): its policy loss leaves stale gradients in the
+            # task embedding that leak into the next world-model step. We drop them, as the paper-era code did.
+            model.task_emb.weight.grad = None
+        self.scale.value.copy_(new_scale)
+        model.soft_update_target(cfg.tau)
+        model.eval()
+        metrics.update(pi_metrics)
+        metrics["pi_scale"] = self.scale.value[0].detach()
+        return metrics
+
+    def _model_loss(
         self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor, terminated: torch.Tensor,
         task: torch.Tensor | None,
-    ) -> dict[str, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """World-model loss (paper Eq. 5). obs (H+1, B, *obs_shape), action/reward/terminated (H, B, .).
+
+        Returns the total loss, the latent rollout zs (H+1, B, L) and detached metrics.
+        """
         cfg, model = self.cfg, self.model
         H = cfg.horizon
         K, vmin, vmax = cfg.num_bins, cfg.vmin, cfg.vmax
@@ -172,11 +225,10 @@ class TDMPC2:
                 next_z, next_a, task, reduce="min", target=True
             ).float()
 
-        model.train()
         with self._autocast:
             z = model.encode(obs[0], task)
             zs = [z]
-            consistency = torch.zeros((), device=self.device)
+            consistency = torch.zeros((), device=obs.device)
             for t in range(H):
                 z = model.next(z, action[t], task)
                 consistency = consistency + rho[t] * F.mse_loss(z.float(), next_z[t].float())
@@ -195,29 +247,19 @@ class TDMPC2:
         if term_logits is not None:
             termination_loss = F.binary_cross_entropy_with_logits(term_logits.float(), terminated)
         else:
-            termination_loss = torch.zeros((), device=self.device)
+            termination_loss = torch.zeros((), device=obs.device)
         total_loss = (
             cfg.consistency_coef * consistency_loss
             + cfg.reward_coef * reward_loss
             + cfg.termination_coef * termination_loss
             + cfg.value_coef * value_loss
         )
-        total_loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-        self.optim.step()
-        self.optim.zero_grad(set_to_none=True)
-
-        pi_metrics = self._update_pi(zs_t.detach(), task)
-        model.soft_update_target(cfg.tau)
-        model.eval()
         metrics = {
             "consistency_loss": consistency_loss.detach(),
             "reward_loss": reward_loss.detach(),
             "value_loss": value_loss.detach(),
             "termination_loss": termination_loss.detach(),
             "total_loss": total_loss.detach(),
-            "grad_norm": grad_norm.detach(),
-            **pi_metrics,
         }
         if term_logits is not None:
             pred = (torch.sigmoid(term_logits[-1].detach().float()) > 0.5).float()
@@ -225,34 +267,33 @@ class TDMPC2:
             tp = (pred * true).sum()
             metrics["termination_rate"] = pred.mean()
             metrics["termination_f1"] = 2 * tp / (pred.sum() + true.sum() + 1e-8)
-        return metrics
+        return total_loss, zs_t, metrics
 
-    def _update_pi(self, zs: torch.Tensor, task: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        """Policy prior update (spec §2.5.7): maximise scaled Q (avg of two random Qs, weights detached, dropout on)
-        plus an entropy bonus, weighted by rho^t and averaged over the H+1 latents."""
+    def _pi_loss(
+        self, zs: torch.Tensor, task: torch.Tensor | None, scale: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Policy prior loss (spec §2.5.7): maximise scaled Q (avg of two random Qs, weights detached, dropout on)
+        plus an entropy bonus, weighted by rho^t and averaged over the H+1 latents.
+
+        zs: (H+1, B, L) detached latents. scale: the running scale's value (1,) before this update. Returns the loss,
+        the updated scale value (1,) and detached metrics.
+        """
         cfg = self.cfg
         with self._autocast:
             action, info = self.model.pi(zs, task)
             q = self.model.q_value(zs, action, task, reduce="avg", detach=True).float()
-        self.scale.update(q[0].detach())
-        q = self.scale(q)
+        # As in the reference the running scale is first updated with this batch's Q at t=0, then divides; the new
+        # value is returned and stored by the caller, so compiled code mutates no state.
+        new_scale = self.scale.next_value(q[0].detach(), scale)
+        q = q / new_scale
         per_step = -(cfg.entropy_coef * info["scaled_entropy"] + q).mean(dim=(1, 2))  # (H+1,)
         pi_loss = (per_step * self._rho).mean()
-        pi_loss.backward()
-        pi_grad_norm = torch.nn.utils.clip_grad_norm_(self.model.pi_net.parameters(), cfg.grad_clip_norm)
-        self.pi_optim.step()
-        self.pi_optim.zero_grad(set_to_none=True)
-        if self.model.multitask:
-            # Deviation from the reference (documented, spec §2.5): its policy loss leaves stale gradients in the
-            # task embedding that leak into the next world-model step. We drop them, as the paper-era code did.
-            self.model.task_emb.weight.grad = None
-        return {
+        metrics = {
             "pi_loss": pi_loss.detach(),
-            "pi_grad_norm": pi_grad_norm.detach(),
             "pi_entropy": info["entropy"].mean().detach(),
             "pi_scaled_entropy": info["scaled_entropy"].mean().detach(),
-            "pi_scale": self.scale.value[0].detach(),
         }
+        return pi_loss, new_scale, metrics
 
     # -- state -----------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:

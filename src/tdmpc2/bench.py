@@ -12,6 +12,7 @@ import platform
 import resource
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -48,7 +49,10 @@ def matmul_peak_gflops(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> f
 
 def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict:
     """Time plan() and update() of an agent configured by ``args`` (key=value) on synthetic inputs of the
-    task's shapes; optionally run ``loop_steps`` agent steps of the real training loop after seeding."""
+    task's shapes; optionally run ``loop_steps`` agent steps of the real training loop after seeding.
+
+    With ``num_envs=N`` a planning call plans for N observations at once; the estimate of agent steps/s is then
+    N / (plan + N * update), since every agent step of every env is followed by one update."""
     cfg = parse_overrides(args)
     env, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
@@ -64,7 +68,10 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         reward=torch.rand(H, B, 1),
         terminated=torch.zeros(H, B, 1),
     )
-    act = lambda: agent.act(obs, t0=False)
+    # num_envs=N: one batched planning call for N observations per vector step, and N updates (UTD per agent step).
+    n = cfg.num_envs
+    obs_n = obs.expand(n, *obs.shape[1:]).clone()
+    act = lambda: agent.act(obs_n, t0=False)
     upd = lambda: agent.update(batch)["total_loss"].item()
     plan_ms = _median_ms(act, repeats)
     update_ms = _median_ms(upd, repeats)
@@ -77,23 +84,40 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         "update_gflop": update_flops / 1e9,
         "plan_gflops_per_s": plan_flops / (plan_ms * 1e6),
         "update_gflops_per_s": update_flops / (update_ms * 1e6),
-        "est_agent_steps_per_s": 1e3 / (plan_ms + update_ms),
+        "num_envs": n,
+        "est_agent_steps_per_s": n * 1e3 / (plan_ms + n * update_ms),
     }
     if loop_steps:
-        from .trainer import OnlineTrainer
-
-        loop_cfg = cfg.replace(steps=loop_steps + 200, seed_steps=200, eval_freq=10**9, save_agent=False,
-                               save_csv=False, progress=False, work_dir="/tmp/tdmpc2-bench")
-        trainer = OnlineTrainer(loop_cfg)
-        t = time.perf_counter()
-        trainer.train()
-        wall = time.perf_counter() - t
-        result["loop_agent_steps_per_s"] = loop_steps / max(wall, 1e-9)  # includes the 200-step seed phase
+        result.update(_loop_rate(cfg, spec.episode_length, loop_steps))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if torch.cuda.is_available():
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     env.close()
     return result
+
+
+def _loop_rate(cfg, episode_length: int, loop_steps: int) -> dict:
+    """Agent steps/s of the real training loop (env steps, planning, buffer, one update per agent step), without
+    evaluation: the median over the episodes that started after seeding, skipping the one that contains the burst of
+    seed-phase updates. One episode of random actions seeds the buffer."""
+    import csv
+    import tempfile
+
+    from .trainer import OnlineTrainer
+
+    seed = episode_length * cfg.num_envs
+    with tempfile.TemporaryDirectory() as work:
+        loop_cfg = cfg.replace(steps=seed + loop_steps, seed_steps=seed, eval_episodes=0, save_agent=False,
+                               save_csv=True, progress=False, tensorboard=False, work_dir=work)
+        OnlineTrainer(loop_cfg).train()
+        csv_path = next(Path(work).rglob("train.csv"))
+        with open(csv_path) as f:
+            rows = [r for r in csv.DictReader(f) if int(r["num_updates"]) > 0]
+    clean = [float(r["agent_steps_per_second"]) for r in rows[cfg.num_envs:]]
+    if not clean:
+        return {"loop_agent_steps_per_s": None,
+                "loop_note": f"loop_steps={loop_steps} is too short: give at least {2 * seed} (two episodes)"}
+    return {"loop_agent_steps_per_s": statistics.median(clean), "loop_episodes": len(clean)}
 
 
 def machine() -> dict:

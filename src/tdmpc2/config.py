@@ -73,7 +73,7 @@ class Config:
 
     # evaluation
     checkpoint: str | None = None
-    eval_episodes: int = 10
+    eval_episodes: int = 10  # 0: no evaluation (throughput measurements)
     eval_freq: int = 50_000  # agent steps between evaluations (as in the reference; eval.csv logs frames too)
 
     # training
@@ -216,11 +216,11 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "entropy_coef": (0.0, math.inf, True, False),
 }
 POSITIVE_INTS = (
-    "eval_episodes", "eval_freq", "steps", "batch_size", "buffer_size", "iterations", "num_samples", "num_elites",
+    "eval_freq", "steps", "batch_size", "buffer_size", "iterations", "num_samples", "num_elites",
     "horizon", "num_bins", "num_enc_layers", "enc_dim", "num_channels", "mlp_dim", "latent_dim", "task_dim",
     "num_q", "simnorm_dim", "num_envs", "checkpoint_freq",
 )
-NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed")
+NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed", "eval_episodes")
 
 _ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")
 _NONE = {"none", "null", "???", "~", ""}

@@ -31,10 +31,15 @@ class RunningScale(nn.Module):
         return x_sorted[lo] * (1 - w) + x_sorted[hi] * w
 
     @torch.no_grad()
-    def update(self, x: torch.Tensor) -> None:
+    def next_value(self, x: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """The scale after observing x (B, 1), starting from ``value`` (1,); pure, so it can run in compiled code."""
         p = self._percentile(x)
         new = (p[1] - p[0]).clamp(min=1.0)
-        self.value.lerp_(new.view(1), self.tau)
+        return torch.lerp(value, new.view(1), self.tau)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        self.value.copy_(self.next_value(x, self.value))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x / self.value

@@ -218,6 +218,8 @@ class OnlineTrainer:
         return self.elapsed_before + time.time() - self._t0
 
     def _eval(self, step: int) -> None:
+        if self.cfg.eval_episodes == 0:
+            return
         video: list | None = [] if self.cfg.save_video else None
         # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
         # training envs, which are mid-episode when N > 1.
