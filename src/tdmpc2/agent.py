@@ -105,9 +105,11 @@ class TDMPC2:
                 # call (hundreds of small kernels); inductor's C++ wrapper removes it: model_size=1 planning
                 # 77 -> 51 ms (BENCHMARKS.md), at the price of a longer first compile (cached across runs).
                 opts = dict(options={"cpp_wrapper": True})
-            self._model_loss_fn = torch.compile(self._model_loss, **opts)
-            self._pi_loss_fn = torch.compile(self._pi_loss, **opts)
-            self._plan_fn = torch.compile(self.planner.plan, **opts)
+            # dynamic=False: one static graph per shape. Planning sees two batch sizes (N training envs, 1 for
+            # evaluation); static kernels for each beat one dynamic-shape graph.
+            self._model_loss_fn = torch.compile(self._model_loss, dynamic=False, **opts)
+            self._pi_loss_fn = torch.compile(self._pi_loss, dynamic=False, **opts)
+            self._plan_fn = torch.compile(self.planner.plan, dynamic=False, **opts)
 
     # -- acting ----------------------------------------------------------------------------------------------
     @property
