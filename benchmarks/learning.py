@@ -65,6 +65,15 @@ def metric_for(task: str) -> str:
     return "success" if task.startswith(SUCCESS_PREFIXES) else "reward"
 
 
+def reference_csv(algo: str, task: str) -> Path:
+    """The published curve of a task. The results name MyoSuite tasks myo-hand-<x> where the task names (ours and
+    the reference implementation's) are myo-<x>."""
+    path = REFERENCE / algo / f"{task}.csv"
+    if not path.is_file() and task.startswith("myo-"):
+        path = REFERENCE / algo / f"myo-hand-{task[4:]}.csv"
+    return path
+
+
 def task_dirs(out: Path) -> list[tuple[str, Path]]:
     """(task, directory) for every task under ``out``; a task dir holds seed dirs with an eval.csv. Task names may
     contain a slash (gym/Hopper-v5), so the search goes one level deeper."""
@@ -82,7 +91,7 @@ def report(args: argparse.Namespace) -> None:
              "| within/above spread |", "|---|---|---|---|---|---|---|---|"]
     for task, task_dir in task_dirs(out):
         metric = metric_for(task)
-        ref_path = REFERENCE / "tdmpc2" / f"{task}.csv"
+        ref_path = reference_csv("tdmpc2", task)
         ref = read_curve(ref_path, metric) if ref_path.is_file() else {}
         curves = {}
         for seed_dir in sorted(d for d in task_dir.iterdir() if d.is_dir()):
@@ -167,7 +176,7 @@ def _plot(task: str, metric: str, curves: dict[str, list[tuple[int, float]]], pa
     xmax = max((p[-1][0] for p in curves.values()), default=100_000)
     for algo, color in (("tdmpc2", "tab:blue"), ("tdmpc", "tab:orange"), ("sac", "tab:green"),
                         ("dreamerv3", "tab:purple")):
-        ref_path = REFERENCE / algo / f"{task}.csv"
+        ref_path = reference_csv(algo, task)
         if not ref_path.is_file():
             continue
         for i, curve in enumerate(read_curve(ref_path, metric).values()):
