@@ -132,3 +132,21 @@ def test_cuda_matches_cpu():
     b = Batch(obs=torch.randn(4, 16, 5), action=torch.rand(3, 16, 1), reward=torch.rand(3, 16, 1),
               terminated=torch.zeros(3, 16, 1))
     assert torch.isfinite(gpu.update(b)["total_loss"]).item()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_compile_path():
+    """compile=true on CUDA (CUDA graphs): metrics of earlier updates and plan means stay valid across replays."""
+    agent = TDMPC2(parse_overrides(tiny_overrides(device="cuda", compile="true")), SPEC)
+    b = Batch(obs=torch.randn(4, 8, 5), action=torch.rand(3, 8, 1) * 2 - 1, reward=torch.rand(3, 8, 1),
+              terminated=torch.zeros(3, 8, 1))
+    kept = [agent.update(b) for _ in range(4)]
+    means = []
+    for i in range(4):
+        a = agent.act(torch.randn(1, 5), t0=i == 0)
+        assert a.abs().max() <= 1
+        means.append(agent.plan_mean)
+    assert all(torch.isfinite(m["total_loss"]).item() for m in kept)
+    assert len({round(m["total_loss"].item(), 6) for m in kept}) > 1  # not all overwritten by the last replay
+    assert all(torch.isfinite(m).all().item() for m in means)

@@ -68,10 +68,8 @@ class TDMPC2:
             action_dims=list(spec.action_dims) if spec.multitask else None, episodic=self.episodic,
         ).to(self.device)
         self.model.eval()
-        # Fused Adam (one kernel over all parameters) on the CPU and in eager CUDA; the foreach + capturable
-        # variant under compile on CUDA (CUDA graphs need the step counter on the device).
-        capturable = self.device.type == "cuda" and cfg.compile
-        adam = dict(capturable=True, foreach=True) if capturable else dict(fused=True)
+        # Fused Adam (one kernel over all parameters) on CPU and CUDA; the optimizer steps run eager in every mode.
+        adam = dict(fused=True)
         self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, **adam)
         self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, **adam)
         self.scale = RunningScale(cfg.tau).to(self.device)
@@ -184,8 +182,6 @@ class TDMPC2:
         self.optim.step()
         self.optim.zero_grad(set_to_none=True)
 
-        if self._cudagraphs:
-            torch.compiler.cudagraph_mark_step_begin()
         pi_loss, new_scale, pi_metrics = self._pi_loss_fn(zs.detach(), batch.task, self.scale.value)
         pi_loss.backward()
         pi_metrics["pi_grad_norm"] = torch.nn.utils.clip_grad_norm_(
@@ -202,6 +198,9 @@ class TDMPC2:
         model.eval()
         metrics.update(pi_metrics)
         metrics["pi_scale"] = self.scale.value[0].detach()
+        if self._cudagraphs:
+            # CUDA-graph outputs are overwritten by the next replay; the trainer keeps metrics across updates.
+            metrics = {k: v.clone() for k, v in metrics.items()}
         return metrics
 
     def _model_loss(
