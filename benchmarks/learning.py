@@ -94,16 +94,11 @@ def report(args: argparse.Namespace) -> None:
         ref_path = reference_csv("tdmpc2", task)
         ref = read_curve(ref_path, metric) if ref_path.is_file() else {}
         curves = {}
-        for seed_dir in sorted(d for d in task_dir.iterdir() if d.is_dir()):
-            eval_csv = seed_dir / "eval.csv"
-            if not eval_csv.is_file():
+        for seed, run in read_runs(task_dir, metric).items():
+            if not run:
                 continue
-            with open(eval_csv) as f:
-                rows = list(csv.DictReader(f))
-            if not rows:
-                continue
-            pts = [(int(float(r["step"])), float(r[f"episode_{metric}"])) for r in rows]
-            curves[seed_dir.name] = pts
+            pts = sorted(run.items())
+            curves[seed] = pts
             frames, ours = pts[-1]
             best = max(v for _, v in pts)
             fmt = (lambda v: f"{v:.2f}") if metric == "success" else (lambda v: f"{v:.0f}")
@@ -123,7 +118,7 @@ def report(args: argparse.Namespace) -> None:
                 inside = "not comparable yet"
             else:
                 ref_s, inside = "n/a (no published curve)", "n/a"
-            lines.append(f"| {task} | {metric} | {seed_dir.name} | {frames:,} | {fmt(ours)} | {fmt(best)} | {ref_s} "
+            lines.append(f"| {task} | {metric} | {seed} | {frames:,} | {fmt(ours)} | {fmt(best)} | {ref_s} "
                          f"| {inside} |")
         _plot(task, metric, curves, out / f"{task.replace('/', '_')}.png")
     (out / "summary.md").write_text("\n".join(lines) + "\n")

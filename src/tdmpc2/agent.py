@@ -69,9 +69,8 @@ class TDMPC2:
         ).to(self.device)
         self.model.eval()
         # Fused Adam (one kernel over all parameters) on CPU and CUDA; the optimizer steps run eager in every mode.
-        adam = dict(fused=True)
-        self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, **adam)
-        self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, **adam)
+        self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, fused=True)
+        self.pi_optim = torch.optim.Adam(self.model.pi_net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
         self.scale = RunningScale(cfg.tau).to(self.device)
         self.planner = MPPI(cfg, spec.action_dim)
         if spec.multitask:

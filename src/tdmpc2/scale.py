@@ -36,10 +36,3 @@ class RunningScale(nn.Module):
         p = self._percentile(x)
         new = (p[1] - p[0]).clamp(min=1.0)
         return torch.lerp(value, new.view(1), self.tau)
-
-    @torch.no_grad()
-    def update(self, x: torch.Tensor) -> None:
-        self.value.copy_(self.next_value(x, self.value))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x / self.value
