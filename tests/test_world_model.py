@@ -6,7 +6,7 @@ from torch import nn
 
 from tdmpc2 import tasks as T
 from tdmpc2.config import parse_overrides
-from tdmpc2.nn import Ensemble, mlp
+from tdmpc2.nn import Ensemble, mlp, select_members
 from tdmpc2.world_model import WorldModel
 
 
@@ -81,6 +81,17 @@ def test_ensemble_equals_loop_over_members():
                 net[i].ln.weight.data.copy_(layer.ln.weight[q])
                 net[i].ln.bias.data.copy_(layer.ln.bias[q])
         assert torch.allclose(net(x), out[q], atol=1e-5)
+
+
+def test_selected_members_equal_indexing_the_full_ensemble():
+    torch.manual_seed(0)
+    ens = Ensemble(5, 10, [16, 16], 7)
+    for layer in ens.layers:
+        nn.init.normal_(layer.weight, std=0.3)
+    x = torch.randn(4, 10)
+    members = torch.tensor([3, 1])
+    assert torch.equal(select_members(ens.layers[0].weight, members), ens.layers[0].weight[members])
+    assert torch.allclose(ens(x, members=members), ens(x)[members], atol=1e-6)
 
 
 def test_ensemble_dropout_masks_differ_per_member():

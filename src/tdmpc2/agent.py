@@ -104,9 +104,14 @@ class TDMPC2:
                 opts = dict(options={"cpp_wrapper": True})
             # dynamic=False: one static graph per shape. Planning sees two batch sizes (N training envs, 1 for
             # evaluation); static kernels for each beat one dynamic-shape graph.
+            self._plan_fn = torch.compile(self.planner.plan, dynamic=False, **opts)
+            if self.device.type == "cpu":
+                # The losses draw the Q-ensemble dropout masks with ATen's random kernels instead of inductor's
+                # generated per-element RNG: model_size=1 update 57 -> 48 ms on this 2-core CPU (BENCHMARKS.md),
+                # and the compiled update then consumes the same random stream as the eager one.
+                opts = dict(options={**opts["options"], "fallback_random": True})
             self._model_loss_fn = torch.compile(self._model_loss, dynamic=False, **opts)
             self._pi_loss_fn = torch.compile(self._pi_loss, dynamic=False, **opts)
-            self._plan_fn = torch.compile(self.planner.plan, dynamic=False, **opts)
 
     # -- acting ----------------------------------------------------------------------------------------------
     @property

@@ -91,6 +91,18 @@ def weight_init(m: nn.Module) -> None:
         m.reset_parameters()
 
 
+def select_members(p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
+    """``p[members]`` for a parameter p (M, ...) and indices (k,), computed as a one-hot (k, M) @ (M, rest) matmul.
+
+    Exact in float32 (every output is 1 * p[i] plus zeros). Why not index_select: under torch.compile the gather is
+    fused into the LayerNorm/Mish kernel that consumes it, and that kernel then runs about 4x slower per element on
+    a CPU (indirect loads with bounds checks in the inner loop); the matmul is a separate tiny kernel. Autocast is
+    off so the parameters are not rounded to bfloat16 on the way (the LayerNorm affine stays float32)."""
+    onehot = (members.view(-1, 1) == torch.arange(p.shape[0], device=p.device)).to(p.dtype)  # (k, M)
+    with torch.autocast(p.device.type, enabled=False):
+        return (onehot @ p.reshape(p.shape[0], -1)).view(-1, *p.shape[1:])
+
+
 class EnsembleLinear(nn.Module):
     """``num`` independent linear layers evaluated as one batched matmul, with optional per-member LayerNorm,
     dropout (independent masks per member) and activation.
@@ -126,9 +138,9 @@ class EnsembleLinear(nn.Module):
         w, b = self.weight, self.bias
         g, beta = (self.ln.weight, self.ln.bias) if self.ln is not None else (None, None)
         if members is not None:
-            w, b = w.index_select(0, members), b.index_select(0, members)
+            w, b = select_members(w, members), select_members(b, members)
             if g is not None:
-                g, beta = g.index_select(0, members), beta.index_select(0, members)
+                g, beta = select_members(g, members), select_members(beta, members)
         if detach:
             w, b = w.detach(), b.detach()
             if g is not None:

@@ -191,8 +191,9 @@ class WorldModel(nn.Module):
         reduce: Literal["min", "avg"] = "min", target: bool = False, detach: bool = False,
     ) -> torch.Tensor:
         """Q value from two randomly drawn ensemble members (one pair per call, spec §2.4): (..., 1)."""
-        # Only the two drawn members are evaluated (identical values, 2/num_q of the cost).
-        idx = torch.rand(self.cfg.num_q, device=z.device).argsort()[:2]
+        # Only the two drawn members are evaluated (identical values, 2/num_q of the cost). With num_q=2 (the 1M
+        # model) the pair is always both members and min/mean do not depend on their order: no draw, no selection.
+        idx = torch.rand(self.cfg.num_q, device=z.device).argsort()[:2] if self.cfg.num_q > 2 else None
         q = tmath.two_hot_inv(self.q_logits(z, a, task, target=target, detach=detach, members=idx), self.bins)
         return q.min(0).values if reduce == "min" else q.mean(0)
 
