@@ -2,8 +2,11 @@
 a Markdown table (ms per planning call and per update, GFLOP per call, achieved GFLOP/s and its fraction of the
 measured matmul peak, estimated agent steps/s, peak memory).
 
-    python benchmarks/throughput.py --sizes 1 5 --settings "" "dtype=bfloat16" --repeats 7
-    python benchmarks/throughput.py --sizes 1 --settings "compile=true dtype=bfloat16 num_envs=4" --loop-steps 4000
+    python benchmarks/throughput.py --sizes 1 5 --settings "compile=false dtype=float32" "" --repeats 7
+    python benchmarks/throughput.py --sizes 1 --settings "num_envs=4" --loop-steps 4000
+
+A setting is extra ``key=value`` arguments; "" is the default (compile/dtype ``auto``: the fast path on a CPU). The
+table shows the compile/dtype each run resolved to.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--task", default="cartpole-swingup")
     p.add_argument("--sizes", nargs="+", type=int, default=[1, 5])
-    p.add_argument("--settings", nargs="+", default=["", "dtype=bfloat16"])
+    p.add_argument("--settings", nargs="+", default=["compile=false dtype=float32", ""])
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--loop-steps", type=int, default=0,
                    help="also time the real training loop (needs two episodes after the first: 1000 for cartpole)")
@@ -32,8 +35,9 @@ def main() -> None:
                    f"repeats={args.repeats}", f"loop_steps={args.loop_steps}", *setting.split()]
             r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
             loop = f"{r['loop_agent_steps_per_s']:.2f}" if r.get("loop_agent_steps_per_s") else "-"
-            peak = r["matmul_peak_gflops"]["bfloat16" if "bfloat16" in setting else "float32"]
-            print(f"| {size} | {setting or 'float32 eager'} | {r['plan_ms']:.0f} | {r['update_ms']:.0f} | "
+            peak = r["matmul_peak_gflops"][r["dtype"]]
+            label = f"{setting or 'default'} ({'compile' if r['compile'] else 'eager'} {r['dtype']})"
+            print(f"| {size} | {label} | {r['plan_ms']:.0f} | {r['update_ms']:.0f} | "
                   f"{r['plan_gflop']:.1f} | {r['update_gflop']:.1f} | {r['plan_gflops_per_s']:.0f} "
                   f"({100 * r['plan_gflops_per_s'] / peak:.0f}%) | {r['update_gflops_per_s']:.0f} | "
                   f"{r['est_agent_steps_per_s']:.2f} | {loop} | {r['peak_rss_mb']:.0f} |", flush=True)

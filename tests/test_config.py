@@ -1,6 +1,7 @@
 """Config parsing: reference key=value compatibility and clear errors."""
 
 import pytest
+import torch
 
 from tdmpc2.config import MODEL_SIZES, Config, ConfigError, discount_for, parse_overrides, seed_steps_for
 
@@ -67,3 +68,18 @@ def test_derived_values():
     assert Config(task="mt30").effective_task_dim == 64
     assert Config(task="mt30", model_size=1).effective_task_dim == 96
     assert Config(task="walker-walk").effective_task_dim == 0
+
+
+def test_fast_path_auto_resolves_per_device():
+    from tdmpc2.agent import cpu_has_bf16, resolve_fast_path
+
+    auto = parse_overrides(["compile=auto", "dtype=auto"])
+    assert auto.compile is None and auto.dtype == "auto" and parse_overrides([]).compile is None
+    cpu = resolve_fast_path(auto, torch.device("cpu"))
+    assert cpu.compile is True and cpu.dtype == ("bfloat16" if cpu_has_bf16() else "float32")
+    gpu = resolve_fast_path(auto, torch.device("cuda"))
+    assert gpu.compile is False and gpu.dtype == "float32"
+    # explicit settings win; float32 eager stays available everywhere
+    eager = resolve_fast_path(parse_overrides(["compile=false"]), torch.device("cpu"))
+    assert eager.compile is False and eager.dtype == "float32"
+    assert resolve_fast_path(parse_overrides(["dtype=float32"]), torch.device("cpu")).dtype == "float32"

@@ -45,6 +45,31 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
+def cpu_has_bf16() -> bool:
+    """True where the CPU has bf16 matmul instructions (AVX512-BF16 or AMX); elsewhere bf16 is emulated and
+    slower than float32."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:
+        return False
+
+
+def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config:
+    """Replace compile=auto (None) and dtype=auto by the measured fastest setting for the device.
+
+    CPU: compile=true (BENCHMARKS.md: 2.8x on plan+update at model_size 1 and 5, the same learning on
+    cartpole-balance and cartpole-swingup), with bfloat16 autocast where the CPU has bf16 instructions. GPU and
+    other devices: float32 eager, the reference's numerics, until the GPU paths are measured. Explicit values win.
+    """
+    device = device or resolve_device(cfg.device)
+    on_cpu = device.type == "cpu"
+    compile_ = on_cpu if cfg.compile is None else cfg.compile
+    dtype = cfg.dtype
+    if dtype == "auto":
+        dtype = "bfloat16" if on_cpu and compile_ and cpu_has_bf16() else "float32"
+    return cfg.replace(compile=compile_, dtype=dtype)
+
+
 def is_episodic(cfg: Config, spec: EnvSpec) -> bool:
     """episodic=None means: on where the task can terminate (the reference defaults to false everywhere)."""
     return spec.can_terminate if cfg.episodic is None else bool(cfg.episodic)
@@ -60,8 +85,9 @@ class TDMPC2:
     """
 
     def __init__(self, cfg: Config, spec: EnvSpec, device: torch.device | None = None) -> None:
-        self.cfg, self.spec = cfg, spec
         self.device = device or resolve_device(cfg.device)
+        cfg = resolve_fast_path(cfg, self.device)
+        self.cfg, self.spec = cfg, spec
         self.episodic = is_episodic(cfg, spec)
         self.model = WorldModel(
             cfg, spec.obs_shape, spec.action_dim,

@@ -78,6 +78,8 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
     plan_flops, update_flops = _flops(act), _flops(upd)
     result = {
         "args": " ".join(args),
+        "compile": agent.cfg.compile,  # as resolved (compile/dtype "auto" depend on the device)
+        "dtype": agent.cfg.dtype,
         "plan_ms": plan_ms,
         "update_ms": update_ms,
         "plan_gflop": plan_flops / 1e9,

@@ -144,8 +144,11 @@ class Config:
     # run control (ours)
     seed: int = 1
     device: str = "auto"
-    compile: bool = False  # reference true (CUDA graphs); here a flag over the same code
-    dtype: str = "float32"  # compute dtype of the networks: float32 or bfloat16 (autocast, float32 master weights)
+    # Fast paths, flags over the same code. "auto" (None for compile) picks per device what BENCHMARKS.md measured
+    # to be fastest with the same learning: on a CPU compile=true, plus bfloat16 where the CPU has bf16 matmul
+    # instructions; on a GPU float32 eager (not yet measured there). See agent.resolve_fast_path.
+    compile: bool | None = None  # reference: true (CUDA graphs)
+    dtype: str = "auto"  # compute dtype: auto, float32 or bfloat16 (autocast, float32 master weights)
     resume: bool = False
     checkpoint_freq: int | None = None  # agent steps between checkpoints; None: eval_freq
     save_buffer: bool = False  # include the replay buffer in checkpoints (needed for an exact resume)
@@ -194,7 +197,7 @@ class Config:
 CHOICES: dict[str, tuple[Any, ...]] = {
     "obs": ("state", "rgb"),
     "model_size": (None, *MODEL_SIZES),
-    "dtype": ("float32", "bfloat16"),
+    "dtype": ("auto", "float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
 }
@@ -224,6 +227,7 @@ NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed", "eval_episodes")
 
 _ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")
 _NONE = {"none", "null", "???", "~", ""}
+AUTO_KEYS = {"compile"}  # keys where "auto" means None (chosen at run time)
 _TRUE = {"true", "1", "yes", "on"}
 _FALSE = {"false", "0", "no", "off"}
 
@@ -254,7 +258,7 @@ def _parse_number(text: str, want: type) -> int | float:
 def _coerce(key: str, text: str, annotation: Any) -> Any:
     allowed = _base_types(annotation)
     low = text.strip().lower()
-    if type(None) in allowed and low in _NONE:
+    if type(None) in allowed and (low in _NONE or (key in AUTO_KEYS and low == "auto")):
         return None
     for tp in allowed:
         if tp is bool:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt_io
-from .agent import TDMPC2
+from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
@@ -143,7 +143,8 @@ class OnlineTrainer:
         if cfg.multitask:
             raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task (multitask "
                               "training from the mt30/mt80 datasets is offline)")
-        self.cfg = cfg
+        # compile/dtype "auto" resolved here, so config.json and the logs record what ran.
+        self.cfg = cfg = resolve_fast_path(cfg)
         self.num_envs = cfg.num_envs
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
@@ -173,6 +174,10 @@ class OnlineTrainer:
         if resume_step is not None:
             self.logger.info(f"resumed from {self.ckpt_path} at agent step {self.step:,} "
                              f"({self.num_updates:,} updates, {self.buffer.num_stored_episodes} stored episodes)")
+            if self._fast_path_changes:
+                changes = ", ".join(self._fast_path_changes)
+                self.logger.info(f"note: the checkpoint's run used other numerics ({changes}); pass compile=... "
+                                 "dtype=... to continue with its settings")
         if self.num_envs > 1:
             self.logger.info(f"collecting from {self.num_envs} {cfg.vector_backend} envs (seeds {cfg.seed}.."
                              f"{cfg.seed + self.num_envs - 1}); steps count agent steps over all envs")
@@ -204,6 +209,11 @@ class OnlineTrainer:
     def _restore(self, path: Path) -> int:
         ckpt = ckpt_io.load_file(path)
         ckpt_io.check_compatible(ckpt, self.cfg, self.agent.model)
+        saved = ckpt.get("config") or {}
+        # Not an error (the weights fit either way), but worth saying: e.g. a run started with the float32 eager
+        # default of older versions resumes under compile/dtype=auto.
+        self._fast_path_changes = [f"{k}={saved[k]} -> {getattr(self.cfg, k)}" for k in ("compile", "dtype")
+                                   if k in saved and saved[k] != getattr(self.cfg, k)]
         self.agent.load_state_dict(ckpt["agent"])
         t = ckpt["trainer"]
         self.step, self.episodes, self.num_updates = t["step"], t["episodes"], t["num_updates"]
