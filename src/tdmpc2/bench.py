@@ -90,6 +90,11 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         "est_agent_steps_per_s": n * 1e3 / (plan_ms + n * update_ms),
     }
     if loop_steps:
+        # The loop's trainer builds its own agent. With the compiled graphs of this one still cached, its loop ran
+        # at half the speed of the same loop in a fresh process (4.7 vs 9.4 agent steps/s, model_size=1), so they
+        # are dropped first.
+        del agent, act, upd
+        torch._dynamo.reset()
         result.update(_loop_rate(cfg, spec.episode_length, loop_steps))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if torch.cuda.is_available():
