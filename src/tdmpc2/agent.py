@@ -57,8 +57,9 @@ def cpu_has_bf16() -> bool:
 def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config:
     """Replace compile=auto (None) and dtype=auto by the measured fastest setting for the device.
 
-    CPU: compile=true (BENCHMARKS.md: 2.8x on plan+update at model_size 1 and 5, the same learning on
-    cartpole-balance and cartpole-swingup), with bfloat16 autocast where the CPU has bf16 instructions. GPU and
+    CPU: compile=true (BENCHMARKS.md: 2.5-2.75x float32 eager on plan+update at model sizes 1, 5 and 19; the same
+    learning on cartpole-balance, cartpole-swingup still being measured), with bfloat16 autocast where the CPU has
+    bf16 instructions. GPU and
     other devices: float32 eager, the reference's numerics, until the GPU paths are measured. Explicit values win.
     """
     device = device or resolve_device(cfg.device)

@@ -168,6 +168,7 @@ class OnlineTrainer:
         self.elapsed_before = 0.0  # wall time of earlier (resumed) segments
         self.evals: list[dict] = []
         resume_step = None
+        self._fast_path_changes: list[str] = []  # compile/dtype that differ from a restored checkpoint's run
         if cfg.resume and self.ckpt_path.is_file():
             resume_step = self._restore(self.ckpt_path)
         self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step)
