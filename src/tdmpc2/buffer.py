@@ -39,6 +39,23 @@ class ReplayBuffer:
         self.num_episodes = 0  # episodes ever added
         self.num_rows_added = 0
 
+    @classmethod
+    def from_episodes(
+        cls, data: dict[str, torch.Tensor], horizon: int, batch_size: int, sampling: str = "trajectory", seed: int = 0
+    ) -> ReplayBuffer:
+        """A full buffer over N equal-length episodes given as (N, T, ...) tensors (an offline dataset), adopting
+        their storage without a copy where the tensors are contiguous. Keys as for :meth:`add`."""
+        n, t = data["obs"].shape[:2]
+        if any(tuple(v.shape[:2]) != (n, t) for v in data.values()):
+            raise ValueError("all dataset tensors need the same (episodes, steps) leading shape")
+        buf = cls(n * t, horizon, batch_size, sampling=sampling, seed=seed)
+        buf._data = {k: v.reshape(n * t, *v.shape[2:]) for k, v in data.items()}
+        buf._starts = np.arange(n, dtype=np.int64) * t
+        buf._lens = np.full(n, t, dtype=np.int64)
+        buf._ids = np.arange(n, dtype=np.int64)
+        buf.num_episodes, buf.num_rows_added, buf._cursor = n, n * t, n * t
+        return buf
+
     def __len__(self) -> int:
         """Stored rows."""
         return int(self._lens.sum())

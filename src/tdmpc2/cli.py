@@ -74,9 +74,6 @@ def _evaluate(args: list[str]) -> int:
                               **({"model_size": cli.model_size} if "model_size" in given else {}))
     else:  # official checkpoint: the command line says what it is (task, model_size, ...)
         cfg = cli
-    if cfg.multitask:
-        raise ConfigError(f"evaluating multitask sets ({cfg.task}) needs the multitask environments, which this "
-                          "version does not provide yet; evaluate single tasks")
     set_seed(cfg.seed)
     env, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
@@ -87,6 +84,10 @@ def _evaluate(args: list[str]) -> int:
     agent.model.load_state_dict(ckpt["agent"]["model"])
     if "scale" in ckpt["agent"]:
         agent.scale.load_state_dict(ckpt["agent"]["scale"])
+    if cfg.multitask:
+        return _evaluate_set(agent, env, cfg)
+    if cfg.eval_tasks is not None:
+        raise ConfigError(f"eval_tasks= selects tasks of a task set (mt30, mt80); task={cfg.task} is a single task")
     video: list | None = [] if cfg.save_video else None
     result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video)
     print(f"{cfg.task}: reward {result['episode_reward']:.1f}, success {result['episode_success']:.2f}, "
@@ -95,6 +96,41 @@ def _evaluate(args: list[str]) -> int:
         from .video import save_video
 
         print("video:", save_video(video, cfg.run_dir / "videos" / f"{cfg.task}-eval.mp4"))
+    return 0
+
+
+def _evaluate_set(agent, env, cfg: Config) -> int:
+    """Per-task evaluation of a multitask agent (all tasks of the set, or those of ``eval_tasks``): one line per
+    task as it finishes, then the reference's normalized score (mean of success x 100 on Meta-World tasks and
+    reward / 10 on the others); the results also go to ``<run_dir>/eval.json``."""
+    import json
+
+    from .trainer import evaluate, evaluate_tasks
+
+    ids = None
+    if cfg.eval_tasks is not None:
+        try:
+            ids = [env.task_index(t.strip()) for t in cfg.eval_tasks.split(",") if t.strip()]
+        except ValueError as e:
+            raise ConfigError(f"eval_tasks={cfg.eval_tasks!r}: {e}") from None
+
+    def report(name: str, r: dict) -> None:
+        print(f"{name}: reward {r['episode_reward']:.1f}, success {r['episode_success']:.2f}, "
+              f"length {r['episode_length']:.0f} ({cfg.eval_episodes} episodes)", flush=True)
+
+    out = evaluate_tasks(agent, env, cfg.eval_episodes, tasks=ids, seed=cfg.seed, on_task=report)
+    print(f"{cfg.task}: normalized score {out['normalized_score']:.2f} over {len(out['tasks'])} tasks")
+    if cfg.save_video:
+        from .video import save_video
+
+        for name in out["tasks"]:
+            frames: list = []
+            evaluate(agent, env, 1, seed=cfg.seed, video=frames, task=env.task_index(name))
+            print("video:", save_video(frames, cfg.run_dir / "videos" / f"{name}-eval.mp4"))
+    path = cfg.run_dir / "eval.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"task": cfg.task, "eval_episodes": cfg.eval_episodes, **out}, indent=1))
+    print("results:", path)
     return 0
 
 

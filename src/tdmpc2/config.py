@@ -30,6 +30,10 @@ __all__ = [
 ]
 
 
+TASK_SETS_NAMES = ("mt30", "mt80")
+MULTITASK_BATCH_SIZE = 1024
+
+
 class ConfigError(ValueError):
     """A bad configuration key or value; the message says what would be valid."""
 
@@ -94,6 +98,8 @@ class Config:
     buffer_size: int = 1_000_000
     exp_name: str = "default"
     data_dir: str | None = None
+    # ours: comma-separated names or ids of the tasks of a set (mt30/mt80) to evaluate; None: all of them
+    eval_tasks: str | None = None
     seed_steps: int | None = None  # None: max(1000, 5 * episode_length) agent steps (reference heuristic)
 
     # planning
@@ -158,7 +164,7 @@ class Config:
     # derived values -------------------------------------------------------------------------------------------
     @property
     def multitask(self) -> bool:
-        return self.task in ("mt30", "mt80")
+        return self.task in TASK_SETS_NAMES
 
     @property
     def bin_size(self) -> float:
@@ -368,6 +374,11 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
             preset["latent_dim"] = 512
         preset.update({k: v for k, v in values.items() if k in preset})
         values = {**values, **preset}
+    if values.get("task", base.task) in TASK_SETS_NAMES and "batch_size" not in values \
+            and base.batch_size == Config.batch_size:
+        # Paper §4: the multitask models use a 4x larger batch (1024); the reference code keeps 256 unless
+        # batch_size=1024 is given (as its README's multitask command does). We follow the paper.
+        values["batch_size"] = MULTITASK_BATCH_SIZE
     return validate(dataclasses.replace(base, **values))
 
 

@@ -68,8 +68,10 @@ class Logger:
     """Writes ``eval.csv`` (``step`` = environment frames, as in the published results), ``train.csv`` (every
     loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B."""
 
-    def __init__(self, cfg, run_dir: Path, total_steps: int, action_repeat: int, resume_step: int | None = None):
+    def __init__(self, cfg, run_dir: Path, total_steps: int, action_repeat: int, resume_step: int | None = None,
+                 unit: str = "agent steps"):
         self.cfg = cfg
+        self.unit = unit  # what ``step`` counts in progress lines (offline: updates)
         self.run_dir = run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         self.total_steps = total_steps
@@ -115,6 +117,10 @@ class Logger:
                     self._tb.add_scalar(f"{category}/{k}", v, step)
         if self._wandb is not None:
             self._wandb.log({f"{category}/{k}": v for k, v in metrics.items()}, step=step)
+
+    def log(self, category: str, metrics: dict[str, Any], step: int) -> None:
+        """Send metrics to TensorBoard / W&B only (the offline trainer writes its own CSVs)."""
+        self._external(category, metrics, step)
 
     def log_eval(self, metrics: dict[str, Any]) -> None:
         """metrics: agent_step, episode, episode_reward, episode_success, episode_length, elapsed_time."""
@@ -163,7 +169,7 @@ class Logger:
         eta = (self.total_steps - step) / rate if rate > 0 else float("inf")
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 8.64e5 else "--"
         pct = 100.0 * step / max(self.total_steps, 1)
-        line = f"step {step:,}/{self.total_steps:,} ({pct:.1f}%) | {rate:.2f} agent steps/s | ETA {eta_s} {extra}"
+        line = f"step {step:,}/{self.total_steps:,} ({pct:.1f}%) | {rate:.2f} {self.unit}/s | ETA {eta_s} {extra}"
         if tty:
             sys.stderr.write("\r\033[K" + line)
             sys.stderr.flush()

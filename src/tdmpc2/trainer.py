@@ -49,17 +49,22 @@ class TrainResult:
     interrupted: bool = False
 
 
-def evaluate(agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None) -> dict:
+def evaluate(
+    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None
+) -> dict:
     """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length.
-    If ``video`` is a list, the frames of the first episode are appended to it."""
+    If ``video`` is a list, the frames of the first episode are appended to it. ``task``: the task id within a
+    multitask set (the env is reset to that task and the agent is conditioned on it)."""
     rewards, successes, lengths = [], [], []
+    options = {"task": task} if task is not None else None
+    task_t = torch.tensor([task]) if task is not None else None
     for i in range(episodes):
-        obs, info = env.reset(seed=None if seed is None else seed + i)
+        obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
         done, ep_reward, t = False, 0.0, 0
         while not done:
             if video is not None and i == 0:
                 video.append(env.unwrapped.render())
-            action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True)[0]
+            action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True, task=task_t)[0]
             obs, reward, terminated, truncated, info = env.step(action.numpy())
             ep_reward += float(reward)
             t += 1
@@ -72,6 +77,32 @@ def evaluate(agent: TDMPC2, env, episodes: int, seed: int | None = None, video: 
         "episode_success": float(np.mean(successes)),
         "episode_length": float(np.mean(lengths)),
     }
+
+
+def normalized_score(task: str, result: dict) -> float:
+    """The reference's per-task score of a multitask evaluation: success x 100 for Meta-World, reward / 10 for the
+    others (DMControl returns are in [0, 1000]); the set's normalized score is the mean over its tasks."""
+    return 100.0 * result["episode_success"] if task.startswith("mw-") else result["episode_reward"] / 10.0
+
+
+def evaluate_tasks(
+    agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
+    on_task=None,
+) -> dict:
+    """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
+
+    Returns ``{"tasks": {name: result}, "normalized_score": mean score}``; ``on_task(name, result)`` is called after
+    each task (for progress output: an mt80 evaluation takes a while).
+    """
+    ids = list(range(len(env.tasks))) if tasks is None else tasks
+    results: dict[str, dict] = {}
+    for i in ids:
+        name = env.tasks[i]
+        results[name] = evaluate(agent, env, episodes, seed=seed, task=i)
+        if on_task is not None:
+            on_task(name, results[name])
+    score = float(np.mean([normalized_score(n, r) for n, r in results.items()]))
+    return {"tasks": results, "normalized_score": score}
 
 
 class _EnvSlot:
@@ -141,8 +172,8 @@ class OnlineTrainer:
 
     def __init__(self, cfg: Config) -> None:
         if cfg.multitask:
-            raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task (multitask "
-                              "training from the mt30/mt80 datasets is offline)")
+            raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task; train it "
+                              "offline from its dataset (tdmpc2.offline.OfflineTrainer, `tdmpc2 train` picks it)")
         # compile/dtype "auto" resolved here, so config.json and the logs record what ran.
         self.cfg = cfg = resolve_fast_path(cfg)
         self.num_envs = cfg.num_envs
@@ -398,8 +429,13 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 def train(cfg: Config) -> TrainResult:
-    """Train an agent online on ``cfg.task``; see :class:`OnlineTrainer`."""
+    """Train an agent on ``cfg.task``: online for single tasks (:class:`OnlineTrainer`), offline from the dataset for
+    the task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`), as the reference's train.py."""
+    if cfg.multitask:
+        from .offline import OfflineTrainer
+
+        return OfflineTrainer(cfg).train()
     return OnlineTrainer(cfg).train()
 
 
-__all__ = ["EnvSpec", "OnlineTrainer", "TrainResult", "evaluate", "train"]
+__all__ = ["EnvSpec", "OnlineTrainer", "TrainResult", "evaluate", "evaluate_tasks", "train"]

@@ -1,0 +1,247 @@
+"""Multitask offline training on the mt30/mt80 datasets (paper §4, "Massively multitask world models"; spec §3.4,
+§6.3): ``tdmpc2 train task=mt80 model_size=48 data_dir=/path/to/mt80``.
+
+The datasets are the replay buffers of 240 single-task agents, released as ``chunk_<i>.pt`` files (4 for mt30, 20
+for mt80). Each chunk holds N episode rows of T steps (T = 501 for mt30, 101 for mt80): ``obs`` (N, T, D) zero-padded
+to the set's largest observation, ``action`` (N, T, 6) zero-padded, ``reward`` (N, T), ``task`` (N, T) task ids and
+optionally ``terminated``; step 0 of a row carries the first observation with a dummy action and reward, which is the
+row layout of :class:`~tdmpc2.buffer.ReplayBuffer` too. The released chunks are pickled TensorDicts (``pip install
+'tdmpc2[datasets]'``); a ``.pt`` file holding a plain dict of those tensors works as well.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import checkpoint as ckpt_io
+from .agent import TDMPC2, resolve_fast_path
+from .buffer import ReplayBuffer
+from .config import Config, ConfigError
+from .envs import MissingExtraError, make_env
+from .logger import Logger
+from .trainer import TrainResult, _metric_means, _raise_interrupt, evaluate_tasks, normalized_score, set_seed
+
+DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
+NUM_CHUNKS = {"mt30": 4, "mt80": 20}
+ROW_LENGTH = {"mt30": 501, "mt80": 101}  # steps per dataset row (episode or episode segment), spec §3.4
+KEYS = ("obs", "action", "reward", "task", "terminated")
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def download_hint(name: str, data_dir: str | Path) -> str:
+    n = NUM_CHUNKS[name]
+    url = DATASET_URL.format(name=name, i="{0.." + str(n - 1) + "}")
+    return f"download the {n} chunks into {data_dir}, e.g.: mkdir -p {data_dir} && cd {data_dir} && wget {url}"
+
+
+def load_chunk(path: str | Path) -> dict[str, torch.Tensor]:
+    """One dataset file as a dict of (N, T, ...) tensors (keys obs, action, reward, task[, terminated])."""
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except ModuleNotFoundError as e:
+        if "tensordict" in str(e):
+            raise MissingExtraError(f"{path} is a TensorDict (the released dataset format), which needs the package "
+                                    "'tensordict': pip install 'tdmpc2[datasets]'") from e
+        raise
+    keys = set(obj.keys())
+    missing = [k for k in KEYS[:4] if k not in keys]
+    if missing:
+        raise ValueError(f"{path}: dataset chunks need the keys obs, action, reward, task; missing {missing}")
+    return {k: torch.as_tensor(obj[k]) for k in KEYS if k in keys}
+
+
+def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer:
+    """All ``*.pt`` chunks of ``cfg.data_dir`` (sorted by name) in one replay buffer of (obs, action, reward,
+    terminated, task) rows; each dataset row becomes one stored episode.
+
+    Checks every chunk against the task set (row length, padded obs/action dims, task ids) and says what differs.
+    ``max_rows``: stop after this many dataset rows (a quick look at a large set).
+    """
+    name = cfg.task
+    data_dir = Path(cfg.data_dir)
+    files = sorted(glob.glob(str(data_dir / "*.pt")))
+    if not files:
+        raise ConfigError(f"data_dir={data_dir} has no *.pt dataset chunks; {download_hint(name, data_dir)}")
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in KEYS}
+    rows = 0
+    T = None
+    for f in files:
+        chunk = load_chunk(f)
+        n, t = chunk["reward"].shape[:2]
+        if T is None:
+            T = t
+        obs, action = chunk["obs"], chunk["action"]
+        problems = []
+        if t != T:
+            problems.append(f"rows of {t} steps after rows of {T}")
+        if obs.shape[:2] != (n, t) or obs.shape[-1] != spec.obs_shape[0]:
+            problems.append(f"obs {tuple(obs.shape)}, expected ({n}, {t}, {spec.obs_shape[0]})")
+        if action.shape != (n, t, spec.action_dim):
+            problems.append(f"action {tuple(action.shape)}, expected ({n}, {t}, {spec.action_dim})")
+        task = chunk["task"].long()
+        if task.numel() and (task.min() < 0 or task.max() >= len(spec.tasks)):
+            problems.append(f"task ids in [{int(task.min())}, {int(task.max())}], the set has {len(spec.tasks)}")
+        if problems:
+            raise ValueError(f"{f} does not fit task set {name}: " + "; ".join(problems))
+        if max_rows is not None and rows + n > max_rows:
+            n = max_rows - rows
+            chunk = {k: v[:n] for k, v in chunk.items()}
+            task = task[:n]
+        parts["obs"].append(chunk["obs"].float())
+        parts["action"].append(chunk["action"].float())
+        parts["reward"].append(chunk["reward"].float())
+        parts["task"].append(task)
+        term = chunk.get("terminated")
+        parts["terminated"].append(term.float() if term is not None else torch.zeros(n, t))
+        rows += n
+        if max_rows is not None and rows >= max_rows:
+            break
+    # One concatenation per key, freeing the chunks as it goes (peak memory: the data plus one key's copy).
+    data = {}
+    for k in KEYS:
+        data[k] = torch.cat(parts.pop(k))
+    return ReplayBuffer.from_episodes(data, cfg.horizon, cfg.batch_size, sampling=cfg.buffer_sampling, seed=cfg.seed)
+
+
+class OfflineTrainer:
+    """Multitask offline RL: ``steps`` updates on batches of the dataset, evaluating every ``eval_freq`` updates
+    (update 0 included) on every task of the set, or on those of ``eval_tasks``, with ``eval_episodes`` episodes each.
+
+    Logs ``eval.csv`` (iteration, normalized score, per-task reward and success) and ``train.csv`` (mean update
+    metrics every ``eval_freq`` updates, at most every 1,000); checkpoints ``models/<iteration>.pt`` at every
+    evaluation after the first (as the reference) and ``models/checkpoint.pt`` for ``resume=true``; the final model
+    is ``models/final.pt``. The reference logs the latest single update's metrics; we log their means.
+    """
+
+    def __init__(self, cfg: Config, max_rows: int | None = None) -> None:
+        if not cfg.multitask:
+            raise ConfigError(f"offline training is for the task sets mt30 and mt80, not task={cfg.task}")
+        if cfg.data_dir is None:
+            raise ConfigError(f"task={cfg.task} trains offline from its dataset: give data_dir=PATH "
+                              f"({download_hint(cfg.task, 'PATH')})")
+        self.cfg = cfg = resolve_fast_path(cfg)
+        self.run_dir = cfg.run_dir
+        self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
+        set_seed(cfg.seed)
+        self.env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
+        self.eval_ids = None
+        if cfg.eval_tasks is not None:
+            try:
+                self.eval_ids = [self.env.task_index(t.strip()) for t in cfg.eval_tasks.split(",") if t.strip()]
+            except ValueError as e:
+                raise ConfigError(f"eval_tasks={cfg.eval_tasks!r}: {e}") from None
+        self.agent = TDMPC2(cfg, self.spec)
+        self.buffer = load_dataset(cfg, self.spec, max_rows=max_rows)
+        self.step = 0
+        self.evals: list[dict] = []
+        self.elapsed_before = 0.0
+        resumed = cfg.resume and self.ckpt_path.is_file()
+        if resumed:
+            self._restore()
+        self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates")
+        self.eval_csv = self.run_dir / "eval.csv"
+        self.train_csv = self.run_dir / "train.csv"
+        if not resumed:
+            for p in (self.eval_csv, self.train_csv):
+                p.unlink(missing_ok=True)
+        self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
+                         f"transitions; batch_size={cfg.batch_size}"
+                         + (f"; resumed at update {self.step:,}" if resumed else ""))
+
+    # -- checkpoints -----------------------------------------------------------------------------------------
+    def _state(self, step: int) -> dict:
+        return {"step": step, "num_updates": step, "episodes": 0, "evals": self.evals,
+                "elapsed": self.elapsed_before + time.time() - self._t0}
+
+    def _save(self, step: int) -> None:
+        ckpt_io.atomic_save(ckpt_io.make_checkpoint(self.agent, self._state(step)), self.ckpt_path)
+
+    def _restore(self) -> None:
+        ckpt = ckpt_io.load_file(self.ckpt_path)
+        ckpt_io.check_compatible(ckpt, self.cfg, self.agent.model)
+        self.agent.load_state_dict(ckpt["agent"])
+        t = ckpt["trainer"]
+        self.step, self.evals, self.elapsed_before = t["step"], list(t["evals"]), t["elapsed"]
+        ckpt_io.set_rng_state(ckpt["rng"])
+        # The dataset is reloaded from data_dir; only the sampling stream continues from a fresh seed per resume.
+        self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step])
+
+    # -- logging ---------------------------------------------------------------------------------------------
+    @staticmethod
+    def _append(path: Path, row: dict) -> None:
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def _eval(self, step: int) -> None:
+        if self.cfg.eval_episodes == 0:
+            return
+        out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids, seed=self.cfg.seed)
+        row: dict = {"iteration": step, "normalized_score": out["normalized_score"]}
+        for name, r in out["tasks"].items():
+            row[f"episode_reward+{name}"] = r["episode_reward"]
+            row[f"episode_success+{name}"] = r["episode_success"]
+        row["elapsed_time"] = self.elapsed_before + time.time() - self._t0
+        self.evals.append({"iteration": step, "normalized_score": out["normalized_score"],
+                           "tasks": {n: normalized_score(n, r) for n, r in out["tasks"].items()}})
+        self._append(self.eval_csv, row)
+        self.logger.log("pretrain", row, step)
+        self.logger.info(f"eval | iteration {step:,} | normalized score {out['normalized_score']:.2f} over "
+                         f"{len(out['tasks'])} tasks | {row['elapsed_time']:.0f} s")
+
+    # -- loop ------------------------------------------------------------------------------------------------
+    def train(self) -> TrainResult:
+        cfg, agent = self.cfg, self.agent
+        self._t0 = time.time()
+        prev_handler = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        metrics: list[dict[str, torch.Tensor]] = []
+        log_every = min(cfg.eval_freq, 1000)
+        step = self.step
+        interrupted = False
+        try:
+            while step < cfg.steps:
+                if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
+                    self._eval(step)
+                    if step > 0 and cfg.save_agent:
+                        ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._state(step)),
+                                            self.run_dir / "models" / f"{step}.pt")
+                        self._save(step)
+                metrics.append(agent.update(self.buffer.sample()))
+                step += 1
+                if step % log_every == 0:
+                    row = {"iteration": step, **_metric_means(metrics),
+                           "elapsed_time": self.elapsed_before + time.time() - self._t0}
+                    metrics = []
+                    self._append(self.train_csv, row)
+                    self.logger.log("train", row, step)
+                self.logger.progress(step)
+        except KeyboardInterrupt:
+            interrupted = True
+            if cfg.save_agent:
+                self._save(step)
+            self.logger.info(f"\ninterrupted at update {step:,}; checkpoint written: rerun the same command with "
+                             "resume=true to continue")
+        except BaseException:
+            self.logger.close()
+            raise
+        finally:
+            signal.signal(signal.SIGTERM, prev_handler)
+        if not interrupted and cfg.save_agent:
+            self._save(step)
+            ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._state(step)), self.run_dir / "models" / "final.pt")
+        self.env.close()
+        self.logger.close()
+        (self.run_dir / "evals.json").write_text(json.dumps(self.evals, indent=1))
+        return TrainResult(agent, step, step, 0, self.evals, self.run_dir, interrupted)
