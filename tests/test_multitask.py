@@ -1,0 +1,177 @@
+"""Multitask task sets: the mt30/mt80 env, offline training from a dataset in the released format, evaluation."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+from tdmpc2.cli import main
+from tdmpc2.config import ConfigError, parse_overrides
+from tdmpc2.envs import make_env
+from tdmpc2.offline import OfflineTrainer, load_dataset
+
+from .conftest import tiny_overrides
+
+HAS_TENSORDICT = importlib.util.find_spec("tensordict") is not None
+
+
+def test_task_sets_use_the_papers_multitask_batch_size():
+    assert parse_overrides(["task=mt30"]).batch_size == 1024
+    assert parse_overrides(["task=mt80", "batch_size=256"]).batch_size == 256
+    assert parse_overrides(["task=cartpole-balance"]).batch_size == 256
+
+
+def test_multitask_env_pads_observations_and_slices_actions():
+    env, spec = make_env(parse_overrides(["task=mt30"]))
+    assert spec.obs_shape == (24,) and spec.action_dim == 6 and len(spec.tasks) == 30
+    obs, info = env.reset(seed=0, options={"task": "cartpole-balance"})
+    assert info["task"] == 8 and obs.shape == (24,) and obs.dtype == np.float32
+    assert np.all(obs[5:] == 0) and np.any(obs[:5] != 0)  # cartpole: 5 dims, zero padding after
+    obs, reward, terminated, truncated, info = env.step(np.ones(6, dtype=np.float32))  # 6 dims in, 1 used
+    assert obs.shape == (24,) and info["task"] == 8 and not terminated
+    obs, info = env.reset(seed=0, options={"task": 6})  # by id: acrobot-swingup
+    assert info["task"] == 6 and np.all(obs[6:] == 0)
+    assert sorted(env._envs) == [6, 8]  # sub-envs are built on first use only
+    with pytest.raises(ValueError, match="Did you mean: cartpole-balance"):
+        env.reset(options={"task": "cartpole-balanc"})
+    with pytest.raises(ValueError, match="out of range"):
+        env.reset(options={"task": 30})
+    env.close()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs tdmpc2[metaworld]")
+def test_mt80_includes_metaworld_tasks_with_success():
+    env, spec = make_env(parse_overrides(["task=mt80"]))
+    assert spec.obs_shape == (39,) and spec.has_success and spec.episode_lengths[65] == 100
+    obs, info = env.reset(seed=0, options={"task": "mw-reach"})
+    assert info["task"] == 65 and obs.shape == (39,)
+    _, _, _, _, info = env.step(np.zeros(6, dtype=np.float32))
+    assert "success" in info
+    env.close()
+
+
+def _write_dataset(path, tasks=(8, 6), episodes=2, tensordict=HAS_TENSORDICT, obs_dim=24) -> None:
+    """A small dataset chunk in the released mt30 format, from random-action episodes of the real envs: rows of 501
+    steps, step 0 holding the first observation and a dummy action/reward, obs padded to 24 and actions to 6."""
+    env, spec = make_env(parse_overrides(["task=mt30"]))
+    n, T = len(tasks) * episodes, 501
+    obs = np.zeros((n, T, obs_dim), np.float32)
+    act = np.zeros((n, T, spec.action_dim), np.float32)
+    rew = np.zeros((n, T), np.float32)
+    task = np.zeros((n, T), np.int64)
+    rng = np.random.default_rng(0)
+    k = 0
+    for i in tasks:
+        for e in range(episodes):
+            o, _ = env.reset(seed=e, options={"task": i})
+            obs[k, 0, :24], task[k] = o, i
+            for t in range(1, T):
+                a = np.zeros(spec.action_dim, np.float32)
+                a[: spec.action_dims[i]] = rng.uniform(-1, 1, spec.action_dims[i])
+                o, r, _, _, _ = env.step(a)
+                obs[k, t, :24], act[k, t], rew[k, t] = o, a, r
+            k += 1
+    env.close()
+    data = {"obs": torch.from_numpy(obs), "action": torch.from_numpy(act), "reward": torch.from_numpy(rew),
+            "task": torch.from_numpy(task)}
+    if tensordict:
+        from tensordict import TensorDict
+
+        data = TensorDict(data, batch_size=(n, T))
+    torch.save(data, path)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mt30")
+    _write_dataset(d / "chunk_0.pt")
+    return d
+
+
+def _offline_args(data_dir, work, **extra):
+    keys = dict(task="mt30", data_dir=data_dir, work_dir=work, steps=20, eval_freq=10, eval_episodes=1,
+                eval_tasks="cartpole-balance")
+    return tiny_overrides(**{**keys, **extra})
+
+
+def test_dataset_rows_become_episodes_with_task_ids(dataset):
+    cfg = parse_overrides(_offline_args(dataset, "unused"))
+    _, spec = make_env(cfg)
+    buf = load_dataset(cfg, spec)
+    assert buf.num_stored_episodes == 4 and len(buf) == 4 * 501
+    batch = buf.sample()
+    assert batch.obs.shape == (cfg.horizon + 1, cfg.batch_size, 24) and batch.action.shape[-1] == 6
+    assert set(batch.task.tolist()) <= {6, 8}
+    # acrobot (task 6) has one action dim: the padded dims of its sampled actions are zero
+    acro = batch.task == 6
+    assert torch.all(batch.action[:, acro, 1:] == 0)
+    assert torch.isfinite(batch.reward).all()  # the dummy step-0 rewards are never sampled
+
+
+def test_offline_training_updates_weights_logs_and_evaluates(dataset, tmp_path, capsys):
+    trainer = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path)))
+    before = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    result = trainer.train()
+    after = trainer.agent.model.state_dict()
+    assert result.num_updates == 20 and not result.interrupted
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    assert any(k.startswith("encoder") for k in changed) and any(k.startswith("pi_net") for k in changed)
+    assert any(k.startswith("task_emb") for k in changed)
+    rows = (tmp_path / "eval.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,normalized_score,episode_reward+cartpole-balance") and len(rows) == 3
+    assert (tmp_path / "models" / "10.pt").is_file() and (tmp_path / "models" / "final.pt").is_file()
+    assert len((tmp_path / "train.csv").read_text().splitlines()) == 3  # header + a row per 10 updates
+
+    code = main(["evaluate", f"checkpoint={tmp_path / 'models' / 'final.pt'}", "eval_episodes=1",
+                 "eval_tasks=cartpole-balance,pendulum-swingup", f"work_dir={tmp_path / 'ev'}"])
+    out = capsys.readouterr().out
+    assert code == 0 and "cartpole-balance: reward" in out and "pendulum-swingup: reward" in out
+    assert "mt30: normalized score" in out and (tmp_path / "ev" / "eval.json").is_file()
+
+
+def test_offline_run_resumes_from_its_checkpoint(dataset, tmp_path):
+    OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=10))).train()
+    trainer = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=20, resume="true")))
+    assert trainer.step == 10
+    result = trainer.train()
+    assert result.step == 20
+    iters = [line.split(",")[0] for line in (tmp_path / "eval.csv").read_text().splitlines()[1:]]
+    assert iters == ["0", "10"]  # no evaluation repeated after the resume
+
+
+def test_dataset_errors_say_what_is_wrong(tmp_path):
+    with pytest.raises(ConfigError, match="data_dir=PATH"):
+        OfflineTrainer(parse_overrides(tiny_overrides(task="mt30")))
+    with pytest.raises(ConfigError, match="no \\*.pt dataset chunks.*wget"):
+        OfflineTrainer(parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path)))
+    torch.save({"obs": torch.zeros(2, 501, 39), "action": torch.zeros(2, 501, 6), "reward": torch.zeros(2, 501),
+                "task": torch.zeros(2, 501, dtype=torch.long)}, tmp_path / "chunk_0.pt")
+    with pytest.raises(ValueError, match=r"does not fit task set mt30: obs \(2, 501, 39\), expected \(2, 501, 24\)"):
+        OfflineTrainer(parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path)))
+
+
+def test_official_multitask_checkpoint_evaluates(tmp_path, capsys):
+    """`evaluate task=mt30 model_size=... checkpoint=<official file>` as with the reference's evaluate.py: a state
+    dict in the official key format (current layout, with task embedding and action masks) loads and evaluates."""
+    from tdmpc2.agent import TDMPC2
+
+    cfg = parse_overrides(tiny_overrides(task="mt30"))
+    _, spec = make_env(cfg)
+    ours = TDMPC2(cfg, spec).model.state_dict()
+    renames = {"encoder.": "_encoder.state.", "dynamics.": "_dynamics.", "reward.": "_reward.", "pi_net.": "_pi.",
+               "task_emb.": "_task_emb.", "target_Qs.layers.": "_target_Qs_params.", "Qs.layers.": "_Qs.params."}
+    official = {}
+    for k, v in ours.items():
+        if k == "action_masks":
+            official["_action_masks"] = v
+            continue
+        prefix = next(p for p in renames if k.startswith(p))
+        official[renames[prefix] + k[len(prefix):]] = v
+    torch.save({"model": official}, tmp_path / "mt30-tiny.pt")
+    code = main(["evaluate", *tiny_overrides(task="mt30"), f"checkpoint={tmp_path / 'mt30-tiny.pt'}",
+                 "eval_episodes=1", "eval_tasks=8", f"work_dir={tmp_path}"])
+    out = capsys.readouterr().out
+    assert code == 0 and "cartpole-balance: reward" in out and "normalized score" in out
