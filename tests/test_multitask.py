@@ -30,7 +30,7 @@ def test_multitask_env_pads_observations_and_slices_actions():
     obs, info = env.reset(seed=0, options={"task": "cartpole-balance"})
     assert info["task"] == 8 and obs.shape == (24,) and obs.dtype == np.float32
     assert np.all(obs[5:] == 0) and np.any(obs[:5] != 0)  # cartpole: 5 dims, zero padding after
-    obs, reward, terminated, truncated, info = env.step(np.ones(6, dtype=np.float32))  # 6 dims in, 1 used
+    obs, _, terminated, _, info = env.step(np.ones(6, dtype=np.float32))  # 6 dims in, 1 used
     assert obs.shape == (24,) and info["task"] == 8 and not terminated
     obs, info = env.reset(seed=0, options={"task": 6})  # by id: acrobot-swingup
     assert info["task"] == 6 and np.all(obs[6:] == 0)
@@ -145,7 +145,7 @@ def test_offline_run_resumes_from_its_checkpoint(dataset, tmp_path):
 def test_dataset_errors_say_what_is_wrong(tmp_path):
     with pytest.raises(ConfigError, match="data_dir=PATH"):
         OfflineTrainer(parse_overrides(tiny_overrides(task="mt30")))
-    with pytest.raises(ConfigError, match="no \\*.pt dataset chunks.*wget"):
+    with pytest.raises(ConfigError, match=r"no \*.pt dataset chunks.*wget"):
         OfflineTrainer(parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path)))
     torch.save({"obs": torch.zeros(2, 501, 39), "action": torch.zeros(2, 501, 6), "reward": torch.zeros(2, 501),
                 "task": torch.zeros(2, 501, dtype=torch.long)}, tmp_path / "chunk_0.pt")

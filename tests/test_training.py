@@ -141,7 +141,7 @@ def test_official_checkpoint_conversion_round_trip():
         (["train", "task=cartpole-balanse"], "Did you mean: cartpole-balance"),
         (["train", "task=cartpole-balance", "horizn=5"], "Did you mean: horizon"),
         (["evaluate", "checkpoint=/nonexistent.pt"], "does not exist"),
-        (["train", "task=mt80"], "multitask"),
+        (["train", "task=mt80"], "give data_dir=PATH"),
     ],
 )
 def test_cli_errors_are_clear(argv, needle, capsys):
