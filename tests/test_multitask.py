@@ -175,3 +175,43 @@ def test_official_multitask_checkpoint_evaluates(tmp_path, capsys):
                  "eval_episodes=1", "eval_tasks=8", f"work_dir={tmp_path}"])
     out = capsys.readouterr().out
     assert code == 0 and "cartpole-balance: reward" in out and "normalized score" in out
+
+
+@pytest.fixture(scope="module")
+def pretrained(dataset, tmp_path_factory):
+    """A tiny mt30 model trained offline for a few updates."""
+    work = tmp_path_factory.mktemp("mt30-run")
+    OfflineTrainer(parse_overrides(_offline_args(dataset, work, steps=5, eval_episodes=0))).train()
+    return work / "models" / "final.pt"
+
+
+def test_finetuning_starts_from_the_multitask_model_and_trains(pretrained, tmp_path, capsys):
+    from tdmpc2.checkpoint import load_file
+    from tdmpc2.trainer import OnlineTrainer
+
+    args = tiny_overrides(task="cartpole-swingup", finetune=pretrained, finetune_task="cartpole-balance",
+                          steps=600, seed_steps=500, eval_freq=500, eval_episodes=1, work_dir=tmp_path)
+    trainer = OnlineTrainer(parse_overrides(args))
+    assert trainer.cfg.finetune_set == "mt30" and trainer.spec.obs_shape == (24,) and trainer.spec.action_dim == 6
+    src = load_file(pretrained)["agent"]["model"]
+    start = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    assert torch.equal(start["task_emb.weight"][0], src["task_emb.weight"][8])  # cartpole-balance's embedding
+    assert torch.equal(start["action_masks"], torch.tensor([[1.0, 0, 0, 0, 0, 0]]))
+    assert all(torch.equal(start[k], v) for k, v in src.items() if k not in ("task_emb.weight", "action_masks"))
+    result = trainer.train()
+    end = trainer.agent.model.state_dict()
+    assert result.num_updates > 0
+    assert not torch.equal(start["encoder.0.weight"], end["encoder.0.weight"])
+    assert not torch.equal(start["task_emb.weight"], end["task_emb.weight"])
+    assert main(["evaluate", f"checkpoint={tmp_path / 'models' / 'final.pt'}", "eval_episodes=1"]) == 0
+    assert "cartpole-swingup: reward" in capsys.readouterr().out
+
+
+def test_finetuning_errors_are_clear(pretrained, tmp_path, capsys):
+    base = tiny_overrides(finetune=pretrained)
+    assert main(["train", *base, "task=dog-run"]) == 2
+    assert "does not fit a model trained on mt30" in capsys.readouterr().err
+    assert main(["train", *base, "task=cartpole-swingup", "finetune_task=cartpole-balanse"]) == 2
+    assert "Did you mean: cartpole-balance" in capsys.readouterr().err
+    assert main(["train", *tiny_overrides(task="cartpole-swingup", finetune=pretrained, mlp_dim=64)]) == 2
+    assert "does not match this model" in capsys.readouterr().err

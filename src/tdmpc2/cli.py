@@ -89,7 +89,8 @@ def _evaluate(args: list[str]) -> int:
     if cfg.eval_tasks is not None:
         raise ConfigError(f"eval_tasks= selects tasks of a task set (mt30, mt80); task={cfg.task} is a single task")
     video: list | None = [] if cfg.save_video else None
-    result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video)
+    # A finetuned multitask model is task-conditioned: its one task has id 0.
+    result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video, task=0 if spec.multitask else None)
     print(f"{cfg.task}: reward {result['episode_reward']:.1f}, success {result['episode_success']:.2f}, "
           f"length {result['episode_length']:.0f} ({cfg.eval_episodes} episodes)")
     if video:

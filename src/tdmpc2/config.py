@@ -100,6 +100,12 @@ class Config:
     data_dir: str | None = None
     # ours: comma-separated names or ids of the tasks of a set (mt30/mt80) to evaluate; None: all of them
     eval_tasks: str | None = None
+    # ours: finetune a multitask model (checkpoint path, ours or official) online on this single task (paper §4
+    # "Few-shot learning"); finetune_task: the set's task whose embedding initialises the new task's (None: random);
+    # finetune_set: the set the model was trained on (mt30/mt80), read from the checkpoint when not given.
+    finetune: str | None = None
+    finetune_task: str | None = None
+    finetune_set: str | None = None
     seed_steps: int | None = None  # None: max(1000, 5 * episode_length) agent steps (reference heuristic)
 
     # planning
@@ -176,10 +182,12 @@ class Config:
 
     @property
     def effective_task_dim(self) -> int:
-        """Task embedding size: 0 single-task; reference rule for multitask (spec §1.3)."""
-        if not self.multitask:
+        """Task embedding size: 0 single-task; reference rule for multitask (spec §1.3), with the source set's rule
+        when finetuning a multitask model."""
+        task_set = self.task if self.multitask else self.finetune_set
+        if task_set is None:
             return 0
-        if self.task == "mt80" or self.model_size in (1, 317):
+        if task_set == "mt80" or self.model_size in (1, 317):
             return 96
         return 64
 
@@ -206,6 +214,7 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "dtype": ("auto", "float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
+    "finetune_set": (None, *TASK_SETS_NAMES),
 }
 
 # (low, high, low_inclusive, high_inclusive) for numeric keys.

@@ -175,7 +175,11 @@ class OnlineTrainer:
             raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task; train it "
                               "offline from its dataset (tdmpc2.offline.OfflineTrainer, `tdmpc2 train` picks it)")
         # compile/dtype "auto" resolved here, so config.json and the logs record what ran.
-        self.cfg = cfg = resolve_fast_path(cfg)
+        cfg = resolve_fast_path(cfg)
+        from .finetune import resolve_finetune
+
+        cfg, pretrained = resolve_finetune(cfg)  # finetune=PATH: a multitask model, finetuned on this task
+        self.cfg = cfg
         self.num_envs = cfg.num_envs
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
@@ -186,6 +190,12 @@ class OnlineTrainer:
         # A separate evaluation env, so evaluations do not perturb the training episode stream.
         self.eval_env, _ = make_env(cfg, seed=cfg.seed + 1_000_003)
         self.agent = TDMPC2(cfg, self.spec)
+        # A task-conditioned agent (finetuning a multitask model) sees task id 0 throughout.
+        self.task_ids = torch.zeros(self.num_envs, dtype=torch.long) if self.spec.multitask else None
+        if pretrained is not None and not (cfg.resume and self.ckpt_path.is_file()):
+            from .finetune import load_pretrained
+
+            load_pretrained(self.agent.model, pretrained, cfg)
         self.seed_steps = seed_steps_for(cfg, self.spec.episode_length)
         # buffer_size counts transitions (as the reference's rows, capped by steps); each stored episode also
         # has one observation-only row and storage may leave up to one episode unused when it wraps.
@@ -266,7 +276,8 @@ class OnlineTrainer:
         # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
         # training envs, which are mid-episode when N > 1.
         warm_start = self.agent.plan_mean
-        metrics = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes, video=video)
+        metrics = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes, video=video,
+                           task=0 if self.task_ids is not None else None)
         self.agent.plan_mean = warm_start
         row = {"agent_step": step, "episode": self.episodes, **metrics, "elapsed_time": self._elapsed()}
         self.evals.append(row)
@@ -288,12 +299,15 @@ class OnlineTrainer:
                 "terminated": [0.0]}
 
     def _finish_episode(self, ep: dict[str, list]) -> dict[str, torch.Tensor]:
-        return {
+        out = {
             "obs": torch.stack(ep["obs"]),
             "action": torch.stack(ep["action"]).float(),
             "reward": torch.tensor(ep["reward"], dtype=torch.float32),
             "terminated": torch.tensor(ep["terminated"], dtype=torch.float32),
         }
+        if self.task_ids is not None:
+            out["task"] = torch.zeros(len(ep["obs"]), dtype=torch.long)
+        return out
 
     def _unstored_steps(self, slots: list[_EnvSlot], step: int) -> int:
         """Agent steps before ``step`` in episodes not (yet) in the buffer: what a checkpoint at ``step`` drops."""
@@ -344,7 +358,7 @@ class OnlineTrainer:
                 else:
                     obs = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
                     t0 = torch.tensor([s.t == 0 for s in slots])  # (N,): warm start except at an env's first step
-                    actions = list(agent.act(obs, t0=t0))  # one batched planning call for all envs
+                    actions = list(agent.act(obs, t0=t0, task=self.task_ids))  # one batched planning call
                 for i, (s, action, result) in enumerate(zip(slots, actions, envs.step([a.numpy() for a in actions]),
                                                             strict=True)):
                     obs, reward, terminated, truncated, info = result

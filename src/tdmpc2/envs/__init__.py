@@ -25,4 +25,8 @@ def make_env(cfg, task: str | None = None, seed: int | None = None) -> tuple[gym
         from .multitask import make_multitask
 
         return make_multitask(task, cfg)
+    if getattr(cfg, "finetune_set", None):
+        from .multitask import make_finetune_env
+
+        return make_finetune_env(task, cfg.finetune_set, cfg)
     return make_single(task, cfg)

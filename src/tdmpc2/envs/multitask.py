@@ -24,12 +24,14 @@ class MultitaskEnv(gym.Env):
 
     Args:
         tasks: task names in id order. make: builds one task's env and spec, ``make(name) -> (env, EnvSpec)``.
-        obs_dim / action_dim: the set's padded observation and action dimensions.
+        obs_dim: the set's padded observation dimension. action_dims: each task's action dimension.
+        action_dim: the padded action dimension (default: the largest of action_dims).
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, tasks: tuple[str, ...], make, obs_dim: int, action_dims: tuple[int, ...]) -> None:
+    def __init__(self, tasks: tuple[str, ...], make, obs_dim: int, action_dims: tuple[int, ...],
+                 action_dim: int | None = None) -> None:
         self.tasks = tuple(tasks)
         self.action_dims = tuple(action_dims)
         self._make = make
@@ -37,7 +39,7 @@ class MultitaskEnv(gym.Env):
         self.task_id = 0
         self.obs_dim = obs_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(max(action_dims),), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(action_dim or max(action_dims),), dtype=np.float32)
 
     def task_index(self, task: int | str) -> int:
         """Task id of a name or id of this set; a clear error for anything else."""
@@ -115,3 +117,29 @@ def make_multitask(name: str, cfg) -> tuple[MultitaskEnv, EnvSpec]:
         episode_lengths=tuple(facts["episode_lengths"]),
     )
     return env, spec
+
+
+def make_finetune_env(task: str, set_name: str, cfg) -> tuple[MultitaskEnv, EnvSpec]:
+    """One task presented like a task of ``set_name`` (observations padded to the set's size, the set's action
+    dimension), for finetuning a model trained on that set (``finetune=PATH``). Its task id is 0."""
+    from ..config import ConfigError
+    from .registry import make_single
+
+    facts = T.task_set_facts(set_name)
+    if cfg.obs != "state":
+        raise ConfigError(f"finetuning from {set_name} needs state observations (the set is state-based), not "
+                         f"obs={cfg.obs}")
+    inner, spec = make_single(task, cfg)
+    obs_dim, action_dim = facts["obs_dim"], facts["action_dim"]
+    if len(spec.obs_shape) != 1 or spec.obs_shape[0] > obs_dim or spec.action_dim > action_dim:
+        inner.close()
+        raise ConfigError(f"{task} (obs {spec.obs_shape}, {spec.action_dim} actions) does not fit a model trained on "
+                         f"{set_name} (obs padded to {obs_dim}, {action_dim} actions): it cannot be finetuned from it")
+    env = MultitaskEnv((task,), lambda _name: (inner, spec), obs_dim, (spec.action_dim,), action_dim=action_dim)
+    env.env(0)
+    return env, EnvSpec(
+        task=task, domain=spec.domain, obs_shape=(obs_dim,), action_dim=action_dim,
+        episode_length=spec.episode_length, action_repeat=spec.action_repeat, can_terminate=spec.can_terminate,
+        has_success=spec.has_success, tasks=(task,), action_dims=(spec.action_dim,),
+        episode_lengths=(spec.episode_length,),
+    )

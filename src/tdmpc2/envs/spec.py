@@ -18,7 +18,8 @@ class EnvSpec:
         action_repeat: simulator steps per agent step; environment frames = agent steps * action_repeat.
         can_terminate: whether episodes can end by termination (not only by time limit).
         has_success: whether ``info["success"]`` is meaningful (Meta-World, ManiSkill, MyoSuite).
-        tasks / action_dims / episode_lengths: per-task facts of a multitask set (empty for single tasks).
+        tasks / action_dims / episode_lengths: per-task facts of a multitask set, or of the one task of a run that
+            finetunes a multitask model (the agent is then task-conditioned); empty for plain single tasks.
     """
 
     task: str
@@ -35,4 +36,5 @@ class EnvSpec:
 
     @property
     def multitask(self) -> bool:
-        return len(self.tasks) > 1
+        """Whether the agent is conditioned on a task id (a task set, or finetuning a multitask model)."""
+        return len(self.tasks) > 0
