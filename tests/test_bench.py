@@ -20,3 +20,9 @@ def test_bench_plans_for_n_envs_in_one_call():
     # The same samples, horizon and iterations per env: twice the planning work, the same update.
     assert abs(two["plan_gflop"] / one["plan_gflop"] - 2) < 0.05
     assert two["update_gflop"] == one["update_gflop"]
+
+
+def test_bench_times_multitask_models():
+    r = bench_agent(["task=mt30", *tiny_overrides(batch_size=8)], repeats=1, loop_steps=1000)
+    assert r["plan_ms"] > 0 and r["update_ms"] > 0 and r["update_gflop"] > 0
+    assert "offline" in r["loop_note"]

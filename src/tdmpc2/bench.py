@@ -67,11 +67,14 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         action=torch.rand(H, B, spec.action_dim) * 2 - 1,
         reward=torch.rand(H, B, 1),
         terminated=torch.zeros(H, B, 1),
+        # task sets (mt30/mt80): a batch spread over the set's tasks, as sampled from its dataset
+        task=torch.arange(B) % len(spec.tasks) if spec.multitask else None,
     )
     # num_envs=N: one batched planning call for N observations per vector step, and N updates (UTD per agent step).
     n = cfg.num_envs
     obs_n = obs.expand(n, *obs.shape[1:]).clone()
-    act = lambda: agent.act(obs_n, t0=False)
+    task_n = torch.arange(n) % len(spec.tasks) if spec.multitask else None
+    act = lambda: agent.act(obs_n, t0=False, task=task_n)
     upd = lambda: agent.update(batch)["total_loss"].item()
     plan_ms = _median_ms(act, repeats)
     update_ms = _median_ms(upd, repeats)
@@ -89,6 +92,9 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         "num_envs": n,
         "est_agent_steps_per_s": n * 1e3 / (plan_ms + n * update_ms),
     }
+    if loop_steps and spec.multitask and cfg.multitask:
+        result["loop_note"] = "task sets train offline: no online loop to time"
+        loop_steps = 0
     if loop_steps:
         # The loop's trainer builds its own agent. With the compiled graphs of this one still cached, its loop ran
         # at half the speed of the same loop in a fresh process (4.7 vs 9.4 agent steps/s, model_size=1), so they
