@@ -215,3 +215,25 @@ def test_finetuning_errors_are_clear(pretrained, tmp_path, capsys):
     assert "Did you mean: cartpole-balance" in capsys.readouterr().err
     assert main(["train", *tiny_overrides(task="cartpole-swingup", finetune=pretrained, mlp_dim=64)]) == 2
     assert "does not match this model" in capsys.readouterr().err
+
+
+def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
+    """The batched multitask evaluation (one planning call for all tasks per step) gives each task what evaluating
+    it alone gives: with the deterministic policy mean (mpc=false) the same episodes, up to float rounding."""
+    from tdmpc2.agent import TDMPC2
+    from tdmpc2.checkpoint import load_file
+    from tdmpc2.trainer import evaluate_tasks
+
+    cfg = parse_overrides(tiny_overrides(task="mt30", mpc="false"))
+    env, spec = make_env(cfg)
+    agent = TDMPC2(cfg, spec)
+    agent.model.load_state_dict(load_file(pretrained)["agent"]["model"])
+    ids = [8, 6, 7]  # cartpole-balance, acrobot-swingup, pendulum-swingup: 1-dim actions, different obs sizes
+    side = evaluate_tasks(agent, env, 2, tasks=ids, seed=3)
+    alone = evaluate_tasks(agent, env, 2, tasks=ids, seed=3, batched=False)
+    assert list(side["tasks"]) == ["cartpole-balance", "acrobot-swingup", "pendulum-swingup"]
+    for name, r in alone["tasks"].items():
+        assert r["episode_length"] == side["tasks"][name]["episode_length"] == 500
+        assert side["tasks"][name]["episode_reward"] == pytest.approx(r["episode_reward"], rel=1e-3, abs=1e-2), name
+    assert side["normalized_score"] == pytest.approx(alone["normalized_score"], rel=1e-3, abs=1e-3)
+    env.close()

@@ -87,22 +87,72 @@ def normalized_score(task: str, result: dict) -> float:
 
 def evaluate_tasks(
     agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
-    on_task=None,
+    on_task=None, batched: bool = True,
 ) -> dict:
     """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
 
-    Returns ``{"tasks": {name: result}, "normalized_score": mean score}``; ``on_task(name, result)`` is called after
-    each task (for progress output: an mt80 evaluation takes a while).
+    ``batched`` (default): the tasks with the same episode length run side by side, one batched planning call
+    per step for all of them (an mt80 evaluation is then 2 x 500 + ... planning calls per episode round instead of
+    30 x 500 + 50 x 100), episode ``e`` of every task reset with seed ``seed + e`` as in :func:`evaluate`. With
+    ``batched=False`` the tasks are evaluated one after another by :func:`evaluate`.
+
+    Returns ``{"tasks": {name: result}, "normalized_score": mean score}``; ``on_task(name, result)`` is called
+    as tasks finish (for progress output).
     """
-    ids = list(range(len(env.tasks))) if tasks is None else tasks
+    ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
     results: dict[str, dict] = {}
-    for i in ids:
-        name = env.tasks[i]
-        results[name] = evaluate(agent, env, episodes, seed=seed, task=i)
-        if on_task is not None:
-            on_task(name, results[name])
+    if not batched:
+        for i in ids:
+            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i)
+            if on_task is not None:
+                on_task(env.tasks[i], results[env.tasks[i]])
+    else:
+        groups: dict[int, list[int]] = {}
+        for i in ids:
+            groups.setdefault(env.spec_of(i).episode_length, []).append(i)
+        for group in groups.values():
+            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed)
+            for i in group:
+                results[env.tasks[i]] = per_task[i]
+                if on_task is not None:
+                    on_task(env.tasks[i], per_task[i])
+        results = {env.tasks[i]: results[env.tasks[i]] for i in ids}  # in the order asked for
     score = float(np.mean([normalized_score(n, r) for n, r in results.items()]))
     return {"tasks": results, "normalized_score": score}
+
+
+def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None) -> dict[int, dict]:
+    """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
+    one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
+    ignored) so the batch shape, and with it any compiled graph, stays the same."""
+    n = len(ids)
+    subs = [env.env(i) for i in ids]
+    task = torch.tensor(ids)
+    stats = {i: {"r": [], "s": [], "l": []} for i in ids}
+    for e in range(episodes):
+        obs = [env.pad(sub.reset(seed=None if seed is None else seed + e)[0]) for sub in subs]
+        done = [False] * n
+        ret, length, success = [0.0] * n, [0] * n, [0.0] * n
+        t = 0
+        while not all(done):
+            batch = torch.from_numpy(np.stack(obs)).float()
+            actions = agent.act(batch, t0=t == 0, eval_mode=True, task=task)
+            for j, (i, sub) in enumerate(zip(ids, subs, strict=True)):
+                if done[j]:
+                    continue
+                o, r, terminated, truncated, info = sub.step(actions[j, : env.action_dims[i]].numpy())
+                obs[j] = env.pad(o)
+                ret[j] += float(r)
+                length[j] += 1
+                success[j] = float(info.get("success", 0.0))
+                done[j] = bool(terminated or truncated)
+            t += 1
+        for j, i in enumerate(ids):
+            stats[i]["r"].append(ret[j])
+            stats[i]["s"].append(success[j])
+            stats[i]["l"].append(length[j])
+    return {i: {"episode_reward": float(np.mean(v["r"])), "episode_success": float(np.mean(v["s"])),
+                "episode_length": float(np.mean(v["l"]))} for i, v in stats.items()}
 
 
 class _EnvSlot:

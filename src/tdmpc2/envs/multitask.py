@@ -36,6 +36,7 @@ class MultitaskEnv(gym.Env):
         self.action_dims = tuple(action_dims)
         self._make = make
         self._envs: dict[int, gym.Env] = {}
+        self._specs: dict[int, EnvSpec] = {}
         self.task_id = 0
         self.obs_dim = obs_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
@@ -65,8 +66,18 @@ class MultitaskEnv(gym.Env):
             if spec.obs_shape[0] > self.obs_dim or spec.action_dim != self.action_dims[i]:
                 raise RuntimeError(f"{self.tasks[i]}: obs {spec.obs_shape}, action dim {spec.action_dim} do not fit "
                                    f"the set's padded obs dim {self.obs_dim} / action dim {self.action_dims[i]}")
-            self._envs[i] = env
+            self._envs[i], self._specs[i] = env, spec
         return self._envs[i]
+
+    def spec_of(self, task: int | str) -> EnvSpec:
+        """The single-task spec of a task (its episode length, action repeat, ...)."""
+        i = self.task_index(task)
+        self.env(i)
+        return self._specs[i]
+
+    def pad(self, obs: np.ndarray) -> np.ndarray:
+        """A task's observation zero-padded to the set's size."""
+        return self._pad(obs)
 
     def _pad(self, obs: np.ndarray) -> np.ndarray:
         out = np.zeros(self.obs_dim, dtype=np.float32)
