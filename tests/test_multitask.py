@@ -237,3 +237,16 @@ def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
         assert side["tasks"][name]["episode_reward"] == pytest.approx(r["episode_reward"], rel=1e-3, abs=1e-2), name
     assert side["normalized_score"] == pytest.approx(alone["normalized_score"], rel=1e-3, abs=1e-3)
     env.close()
+
+
+def test_half_precision_chunks_stay_half_and_sample_float32(tmp_path):
+    n, T = 3, 501
+    torch.save({"obs": torch.randn(n, T, 24).half(), "action": torch.rand(n, T, 6).half(),
+                "reward": torch.rand(n, T).half(), "task": torch.full((n, T), 4)}, tmp_path / "chunk_0.pt")
+    cfg = parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path))
+    _, spec = make_env(cfg)
+    buf = load_dataset(cfg, spec)
+    assert buf._data["obs"].dtype == torch.float16  # stored as given
+    batch = buf.sample()
+    assert batch.obs.dtype == batch.action.dtype == batch.reward.dtype == torch.float32
+    assert torch.all(batch.task == 4)

@@ -14,6 +14,11 @@ import torch
 from .agent import Batch
 
 
+def _float32(x: torch.Tensor) -> torch.Tensor:
+    """Batches are float32 whatever precision floating data is stored in (pixels stay uint8)."""
+    return x.float() if x.is_floating_point() and x.dtype != torch.float32 else x
+
+
 class ReplayBuffer:
     """Args:
         capacity: storage rows.
@@ -122,14 +127,14 @@ class ReplayBuffer:
         assert self._data is not None
         idx = torch.from_numpy(self.sample_indices())
         d = self._data
-        obs = d["obs"][idx]
+        obs = _float32(d["obs"][idx])
         act_idx = idx[1:]
         task = d["task"][idx[0]] if "task" in d else None
         return Batch(
             obs=obs,
-            action=d["action"][act_idx],
-            reward=d["reward"][act_idx].unsqueeze(-1),
-            terminated=d["terminated"][act_idx].unsqueeze(-1),
+            action=_float32(d["action"][act_idx]),
+            reward=_float32(d["reward"][act_idx]).unsqueeze(-1),
+            terminated=_float32(d["terminated"][act_idx]).unsqueeze(-1),
             task=task,
         )
 

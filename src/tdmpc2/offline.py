@@ -58,6 +58,10 @@ def load_chunk(path: str | Path) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(obj[k]) for k in KEYS if k in keys}
 
 
+def _floating(x: torch.Tensor) -> torch.Tensor:
+    return x if x.is_floating_point() else x.float()
+
+
 def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer:
     """All ``*.pt`` chunks of ``cfg.data_dir`` (sorted by name) in one replay buffer of (obs, action, reward,
     terminated, task) rows; each dataset row becomes one stored episode.
@@ -95,9 +99,11 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
             n = max_rows - rows
             chunk = {k: v[:n] for k, v in chunk.items()}
             task = task[:n]
-        parts["obs"].append(chunk["obs"].float())
-        parts["action"].append(chunk["action"].float())
-        parts["reward"].append(chunk["reward"].float())
+        # Floating data keeps its stored precision (the buffer returns float32 batches): float16 chunks of mt80
+        # stay half the size of a float32 copy in memory.
+        parts["obs"].append(_floating(chunk["obs"]))
+        parts["action"].append(_floating(chunk["action"]))
+        parts["reward"].append(_floating(chunk["reward"]))
         parts["task"].append(task)
         term = chunk.get("terminated")
         parts["terminated"].append(term.float() if term is not None else torch.zeros(n, t))
