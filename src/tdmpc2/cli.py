@@ -152,7 +152,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             cfg = parse_overrides(args)
             result = train(cfg)
-            print(f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}")
+            if cfg.multitask:  # offline: steps are updates
+                print(f"done: {result.num_updates:,} updates; run dir {result.run_dir}")
+            else:
+                print(f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}")
             return 130 if result.interrupted else 0
         if command in ("evaluate", "eval"):
             return _evaluate(args)
