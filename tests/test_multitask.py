@@ -134,12 +134,16 @@ def test_offline_training_updates_weights_logs_and_evaluates(dataset, tmp_path, 
 
 def test_offline_run_resumes_from_its_checkpoint(dataset, tmp_path):
     OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=10))).train()
+    with open(tmp_path / "train.csv", "a") as f:  # a row written after the checkpoint by a run that was killed
+        f.write("15" + ",0" * 12 + "\n")
     trainer = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=20, resume="true")))
     assert trainer.step == 10
     result = trainer.train()
     assert result.step == 20
     iters = [line.split(",")[0] for line in (tmp_path / "eval.csv").read_text().splitlines()[1:]]
     assert iters == ["0", "10"]  # no evaluation repeated after the resume
+    train_iters = [line.split(",")[0] for line in (tmp_path / "train.csv").read_text().splitlines()[1:]]
+    assert train_iters == ["10", "20"]
 
 
 def test_dataset_errors_say_what_is_wrong(tmp_path):

@@ -117,6 +117,19 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
     return ReplayBuffer.from_episodes(data, cfg.horizon, cfg.batch_size, sampling=cfg.buffer_sampling, seed=cfg.seed)
 
 
+def _keep_rows(path: Path, keep) -> None:
+    """Rewrite a CSV log keeping the rows whose ``iteration`` passes ``keep``."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames or [], [r for r in reader if keep(int(r["iteration"]))]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
 class OfflineTrainer:
     """Multitask offline RL: ``steps`` updates on batches of the dataset, evaluating every ``eval_freq`` updates
     (update 0 included) on every task of the set, or on those of ``eval_tasks``, with ``eval_episodes`` episodes each.
@@ -152,12 +165,22 @@ class OfflineTrainer:
         resumed = cfg.resume and self.ckpt_path.is_file()
         if resumed:
             self._restore()
+        # The Logger serves the progress line and TensorBoard/W&B; the CSVs here have their own columns.
         self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates")
+        ckpt_io.atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n",
+                                  self.run_dir / "config.json")
         self.eval_csv = self.run_dir / "eval.csv"
         self.train_csv = self.run_dir / "train.csv"
-        if not resumed:
+        if not cfg.save_csv:
+            self.eval_csv = self.train_csv = None
+        elif not resumed:
             for p in (self.eval_csv, self.train_csv):
                 p.unlink(missing_ok=True)
+        else:
+            # Rows written after the checkpoint (a killed run) are dropped: they are redone from it.
+            done = {e["iteration"] for e in self.evals}
+            _keep_rows(self.eval_csv, lambda it: it in done)
+            _keep_rows(self.train_csv, lambda it: it <= self.step)
         self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
                          f"transitions; batch_size={cfg.batch_size}"
                          + (f"; resumed at update {self.step:,}" if resumed else ""))
@@ -182,7 +205,9 @@ class OfflineTrainer:
 
     # -- logging ---------------------------------------------------------------------------------------------
     @staticmethod
-    def _append(path: Path, row: dict) -> None:
+    def _append(path: Path | None, row: dict) -> None:
+        if path is None:  # save_csv=false
+            return
         new = not path.exists()
         with open(path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(row))
