@@ -137,3 +137,56 @@ def test_simnorm_groups_sum_to_one():
     m = build(["model_size=1"], obs=5, act=1, meta=False)
     z = m.encode(torch.randn(4, 5))
     assert torch.allclose(z.view(4, -1, 8).sum(-1), torch.ones(4, z.shape[-1] // 8), atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["reference", "squashed", "paper"])
+def test_entropy_terms_follow_their_formulas(mode):
+    """The policy loss's entropy term under each entropy= choice, against the formula written out by hand (and, for
+    the squashed policy, against torch.distributions' tanh-transformed Normal)."""
+    from torch.distributions import Normal, TransformedDistribution
+    from torch.distributions.transforms import TanhTransform
+
+    m = build(["model_size=1", f"entropy={mode}"], obs=5, act=3, meta=False)
+    nn.init.normal_(m.pi_net[-1].weight, std=0.5)
+    z = torch.rand(64, m.cfg.latent_dim)
+    torch.manual_seed(1)
+    action, info = m.pi(z)
+    torch.manual_seed(1)
+    mean, raw = m.pi_net(z).chunk(2, dim=-1)
+    log_std = m.cfg.log_std_min + 0.5 * (m.cfg.log_std_max - m.cfg.log_std_min) * (torch.tanh(raw) + 1)
+    eps = torch.randn_like(mean)
+    pre = mean + eps * log_std.exp()
+    assert torch.allclose(action, torch.tanh(pre), atol=1e-6)
+    gauss = (-0.5 * eps.pow(2) - log_std).sum(-1, keepdim=True)
+    jac = torch.log(torch.relu(1 - torch.tanh(pre).pow(2)) + 1e-6).sum(-1, keepdim=True)
+    c, A = 0.9189385175704956, 3
+    expected = {
+        "reference": -A * (gauss - A * c),
+        "squashed": -(gauss - A * c - jac),
+        "paper": -(A * (gauss - c) - jac),
+    }[mode]
+    assert torch.allclose(info["scaled_entropy"], expected, rtol=1e-4, atol=1e-3)
+    if mode == "squashed":
+        dist = TransformedDistribution(Normal(mean, log_std.exp()), [TanhTransform()])
+        ok = (torch.tanh(pre).abs() < 0.99).all(-1)  # away from the saturation clamp of the 1e-6 epsilon
+        ref = -dist.log_prob(torch.tanh(pre).clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1, keepdim=True)
+        assert torch.allclose(info["scaled_entropy"][ok], ref[ok], rtol=1e-3, atol=1e-2)
+
+
+def test_squashed_entropy_counts_only_the_tasks_own_action_dims():
+    facts = T.task_set_facts("mt30")
+    m = build(["task=mt30", "model_size=1", "entropy=squashed"], obs=facts["obs_dim"], act=facts["action_dim"],
+              action_dims=facts["action_dims"], meta=False)
+    task = torch.full((32,), 6)  # acrobot-swingup: 1 of the 6 action dims
+    torch.manual_seed(2)
+    action, info = m.pi(torch.rand(32, m.cfg.latent_dim), task)
+    assert torch.all(action[:, 1:] == 0)
+    torch.manual_seed(2)
+    z = torch.rand(32, m.cfg.latent_dim)
+    mean, raw = m.pi_net(m._with_task(z, task)).chunk(2, dim=-1)
+    log_std = (m.cfg.log_std_min + 0.5 * (m.cfg.log_std_max - m.cfg.log_std_min) * (torch.tanh(raw) + 1))[:, :1]
+    eps = torch.randn_like(mean)[:, :1]
+    pre = mean[:, :1] + eps * log_std.exp()
+    expected = -((-0.5 * eps.pow(2) - log_std - 0.9189385175704956)
+                 - torch.log(torch.relu(1 - torch.tanh(pre).pow(2)) + 1e-6))
+    assert torch.allclose(info["scaled_entropy"], expected, rtol=1e-4, atol=1e-4)

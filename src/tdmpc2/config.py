@@ -123,6 +123,11 @@ class Config:
     log_std_min: float = -10.0
     log_std_max: float = 2.0
     entropy_coef: float = 1e-4
+    # ours: the policy loss's entropy term. "reference": the published code's -A * pre-squash log-prob (spec §8.3,
+    # the default: what produced the published results); "squashed": -log pi(a|z) of the tanh-squashed policy (the
+    # entropy SAC and the paper's formula mean; about A times smaller, so entropy_coef may need retuning);
+    # "paper": the paper-era code's formula (spec §2.3). Upstream issues #44, #76.
+    entropy: str = "reference"
 
     # critic
     num_bins: int = 101
@@ -215,6 +220,7 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
     "finetune_set": (None, *TASK_SETS_NAMES),
+    "entropy": ("reference", "squashed", "paper"),
 }
 
 # (low, high, low_inclusive, high_inclusive) for numeric keys.

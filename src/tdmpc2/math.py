@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-_LOG_SQRT_2PI = 0.9189385175704956  # 0.5 * ln(2 pi)
+LOG_SQRT_2PI = 0.9189385175704956  # 0.5 * ln(2 pi)
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -70,7 +70,7 @@ def soft_ce(logits: torch.Tensor, target: torch.Tensor, num_bins: int, vmin: flo
 def gaussian_logprob(eps: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
     """Log-density of ``mean + eps * std`` under N(mean, std), summed over the last dim: (..., A) -> (..., 1).
     The constant 0.5 ln(2 pi) is counted once per dimension (spec §2.3)."""
-    return (-0.5 * eps.pow(2) - log_std - _LOG_SQRT_2PI).sum(-1, keepdim=True)
+    return (-0.5 * eps.pow(2) - log_std - LOG_SQRT_2PI).sum(-1, keepdim=True)
 
 
 def squash(mean: torch.Tensor, action: torch.Tensor, log_prob: torch.Tensor) -> tuple[torch.Tensor, ...]:

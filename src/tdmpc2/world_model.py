@@ -150,7 +150,9 @@ class WorldModel(nn.Module):
 
         Returns:
             action (..., A) in (-1, 1) and a dict with ``mean`` (tanh'd), ``log_std``, ``entropy`` (..., 1) and
-            ``scaled_entropy`` (..., 1) = -A_active * pre-squash log-prob, the term used by the policy loss.
+            ``scaled_entropy`` (..., 1), the term of the policy loss: by default (``entropy=reference``)
+            -A_active * pre-squash log-prob; ``squashed``: the squashed policy's entropy estimate -log pi(a|z);
+            ``paper``: the paper-era formula.
         """
         mean, raw = self.pi_net(self._with_task(z, task)).chunk(2, dim=-1)
         mean, raw = mean.float(), raw.float()
@@ -164,16 +166,26 @@ class WorldModel(nn.Module):
             action_dims = float(self.action_dim)
         log_prob = tmath.gaussian_logprob(eps, log_std)
         scaled_log_prob = log_prob * action_dims
+        pre_squash = log_prob
         action = mean + eps * log_std.exp()
         mean, action, log_prob = tmath.squash(mean, action, log_prob)
-        # Reference quirk kept (spec §8.3): the entropy term is -A * (pre-squash log-prob); the tanh correction
-        # cancels out of scaled_entropy up to the factor L / (L + 1e-8).
-        entropy_scale = scaled_log_prob / (log_prob + 1e-8)
+        mode = self.cfg.entropy  # a config choice, fixed at trace time (no branching on tensor values)
+        if mode == "reference":
+            # Reference quirk kept by default (spec §2.3, §8.3): the entropy term is -A * (pre-squash log-prob);
+            # the tanh correction cancels out of scaled_entropy up to the factor L / (L + 1e-8).
+            scaled_entropy = -log_prob * (scaled_log_prob / (log_prob + 1e-8))
+        elif mode == "squashed":
+            # The entropy of the tanh-squashed Gaussian itself (SAC): -log pi(a|z) with the Jacobian, over the
+            # task's own action dims (masked dims add -0.5 ln(2 pi) each to the Gaussian term: taken out again).
+            scaled_entropy = -(log_prob + tmath.LOG_SQRT_2PI * (self.action_dim - action_dims))
+        else:  # "paper": the paper-era code (spec §2.3): A * (sum(-eps^2/2 - log_std) - 0.5 ln 2pi) - tanh term
+            gauss = pre_squash + tmath.LOG_SQRT_2PI * self.action_dim  # sum(-eps^2/2 - log_std)
+            scaled_entropy = -(action_dims * (gauss - tmath.LOG_SQRT_2PI) - (pre_squash - log_prob))
         info = {
             "mean": mean,
             "log_std": log_std,
             "entropy": -log_prob,
-            "scaled_entropy": -log_prob * entropy_scale,
+            "scaled_entropy": scaled_entropy,
         }
         return action, info
 
