@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -76,6 +77,11 @@ def is_episodic(cfg: Config, spec: EnvSpec) -> bool:
     return spec.can_terminate if cfg.episodic is None else bool(cfg.episodic)
 
 
+class _EmbeddingRenormNote(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "embedding_renorm" not in record.getMessage()
+
+
 class TDMPC2:
     """TD-MPC2 agent.
 
@@ -137,6 +143,12 @@ class TDMPC2:
                 # generated per-element RNG: model_size=1 update 57 -> 48 ms on this 2-core CPU (BENCHMARKS.md),
                 # and the compiled update then consumes the same random stream as the eager one.
                 opts = dict(options={**opts["options"], "fallback_random": True})
+            if spec.multitask and self.device.type == "cpu":
+                # The task embedding's max-norm renormalisation (an in-place op, as in the reference) has no C++
+                # shim and goes through inductor's proxy executor: correct, but it warned once per graph.
+                ir_log = logging.getLogger("torch._inductor.ir")
+                if not any(isinstance(f, _EmbeddingRenormNote) for f in ir_log.filters):
+                    ir_log.addFilter(_EmbeddingRenormNote())
             self._model_loss_fn = torch.compile(self._model_loss, dynamic=False, **opts)
             self._pi_loss_fn = torch.compile(self._pi_loss, dynamic=False, **opts)
 
