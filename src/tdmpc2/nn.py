@@ -92,15 +92,12 @@ def weight_init(m: nn.Module) -> None:
 
 
 def select_members(p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
-    """``p[members]`` for a parameter p (M, ...) and indices (k,), computed as a one-hot (k, M) @ (M, rest) matmul.
+    """``p[members]`` for a parameter p (M, ...) and indices (k,).
 
-    Exact in float32 (every output is 1 * p[i] plus zeros). Why not index_select: under torch.compile the gather is
-    fused into the LayerNorm/Mish kernel that consumes it, and that kernel then runs about 4x slower per element on
-    a CPU (indirect loads with bounds checks in the inner loop); the matmul is a separate tiny kernel. Autocast is
-    off so the parameters are not rounded to bfloat16 on the way (the LayerNorm affine stays float32)."""
-    onehot = (members.view(-1, 1) == torch.arange(p.shape[0], device=p.device)).to(p.dtype)  # (k, M)
-    with torch.autocast(p.device.type, enabled=False):
-        return (onehot @ p.reshape(p.shape[0], -1)).view(-1, *p.shape[1:])
+    (A one-hot matmul in place of the gather was tried, so that inductor would not fuse indirect loads into the
+    LayerNorm kernels; a quiet A/B at model_size=5 showed no difference: planning 101 vs 104 ms, update 124 vs
+    123 ms, BENCHMARKS.md. The plain gather stays.)"""
+    return p.index_select(0, members)
 
 
 class EnsembleLinear(nn.Module):
