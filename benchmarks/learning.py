@@ -5,7 +5,7 @@ Usage::
     python benchmarks/learning.py run --tasks cartpole-balance cup-catch --frames 100000 --seeds 1 \
         --out benchmarks/results/cpu -- model_size=1 eval_episodes=2 eval_freq=2500
     python benchmarks/learning.py report --out benchmarks/results/cpu
-    python benchmarks/learning.py compare benchmarks/results/cpu benchmarks/results/cpu-fast
+    python benchmarks/learning.py compare benchmarks/results/cpu benchmarks/results/cpu-fast [--plot DIR]
 
 ``run`` trains each (task, seed) with ``tdmpc2 train`` (extra ``key=value`` after ``--``) into
 ``<out>/<task>/<seed>/`` (resumable: rerun the same command). ``report`` writes ``<out>/summary.md`` (our last
@@ -155,7 +155,38 @@ def compare(args: argparse.Namespace) -> None:
             f = ".2f" if metric == "success" else ".0f"
             lines.append(f"| {task} | {x:,} | {', '.join(format(v, f) for v in va)} | {format(sum(va) / len(va), f)} | "
                          f"{', '.join(format(v, f) for v in vb)} | {format(sum(vb) / len(vb), f)} |")
+        if args.plot:
+            _plot_pair(task, metric, {a_root.name: ra, b_root.name: rb}, Path(args.plot) / f"{task}.png")
     print("\n".join(lines))
+
+
+def _plot_pair(task: str, metric: str, settings: dict[str, dict[str, dict[int, float]]], path: Path) -> None:
+    """Every seed of two settings on one plot (one colour per setting, thin lines per seed, thick the mean)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install 'tdmpc2[plot]'); skipping plots", file=sys.stderr)
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (name, runs), color in zip(settings.items(), ("tab:blue", "tab:red"), strict=False):
+        for i, (_seed, run) in enumerate(sorted(runs.items())):
+            pts = sorted(run.items())
+            ax.plot(*zip(*pts, strict=True), color=color, alpha=0.4, lw=1,
+                    label=f"{name}, seeds {', '.join(sorted(runs))}" if i == 0 else None)
+        frames = sorted(set().union(*(r.keys() for r in runs.values())))
+        means = [(x, sum(r[x] for r in runs.values() if x in r) / sum(x in r for r in runs.values())) for x in frames]
+        ax.plot(*zip(*means, strict=True), color=color, lw=2.5, label=f"{name}, mean")
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel("success rate" if metric == "success" else "episode return (1 evaluation episode)")
+    ax.set_title(task)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _plot(task: str, metric: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> None:
@@ -206,6 +237,7 @@ def main() -> None:
     cmp = sub.add_parser("compare", help="two result directories side by side at common frames")
     cmp.add_argument("a")
     cmp.add_argument("b")
+    cmp.add_argument("--plot", help="also write <task>.png with both settings' seeds into this directory")
     args = p.parse_args(argv)
     args.overrides = overrides
     {"run": run, "report": report, "compare": compare}[args.command](args)
