@@ -59,9 +59,9 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
     """Replace compile=auto (None) and dtype=auto by the measured fastest setting for the device.
 
     CPU: compile=true (BENCHMARKS.md: 2.5-2.75x float32 eager on plan+update at model sizes 1, 5 and 19; the same
-    learning on cartpole-balance, cartpole-swingup still being measured), with bfloat16 autocast where the CPU has
-    bf16 instructions. GPU and
-    other devices: float32 eager, the reference's numerics, until the GPU paths are measured. Explicit values win.
+    learning as float32 eager on cartpole-balance and cartpole-swingup, 3 seeds each), with bfloat16 autocast where
+    the CPU has bf16 instructions. GPU and other devices: float32 eager, the reference's numerics, until the GPU
+    paths are measured. Explicit values win.
     """
     device = device or resolve_device(cfg.device)
     on_cpu = device.type == "cpu"
