@@ -160,8 +160,8 @@ def compare(args: argparse.Namespace) -> None:
     print("\n".join(lines))
 
 
-def _plot_pair(task: str, metric: str, settings: dict[str, dict[str, dict[int, float]]], path: Path) -> None:
-    """Every seed of two settings on one plot (one colour per setting, thin lines per seed, thick the mean)."""
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, or None (with a note) when matplotlib is not installed."""
     try:
         import matplotlib
 
@@ -169,6 +169,24 @@ def _plot_pair(task: str, metric: str, settings: dict[str, dict[str, dict[int, f
         import matplotlib.pyplot as plt
     except ImportError:
         print("matplotlib is not installed (pip install 'tdmpc2[plot]'); skipping plots", file=sys.stderr)
+        return None
+    return plt
+
+
+def _save(plt, fig, ax, task: str, ylabel: str, path: Path) -> None:
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel(ylabel)
+    ax.set_title(task)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_pair(task: str, metric: str, settings: dict[str, dict[str, dict[int, float]]], path: Path) -> None:
+    """Every seed of two settings on one plot (one colour per setting, thin lines per seed, thick the mean)."""
+    plt = _pyplot()
+    if plt is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -180,23 +198,12 @@ def _plot_pair(task: str, metric: str, settings: dict[str, dict[str, dict[int, f
         frames = sorted(set().union(*(r.keys() for r in runs.values())))
         means = [(x, sum(r[x] for r in runs.values() if x in r) / sum(x in r for r in runs.values())) for x in frames]
         ax.plot(*zip(*means, strict=True), color=color, lw=2.5, label=f"{name}, mean")
-    ax.set_xlabel("environment frames")
-    ax.set_ylabel("success rate" if metric == "success" else "episode return (1 evaluation episode)")
-    ax.set_title(task)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, ax, task, "success rate" if metric == "success" else "episode return (1 evaluation episode)", path)
 
 
 def _plot(task: str, metric: str, curves: dict[str, list[tuple[int, float]]], path: Path) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install 'tdmpc2[plot]'); skipping plots", file=sys.stderr)
+    plt = _pyplot()
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     xmax = max((p[-1][0] for p in curves.values()), default=100_000)
@@ -210,13 +217,7 @@ def _plot(task: str, metric: str, curves: dict[str, list[tuple[int, float]]], pa
             ax.plot(*zip(*pts, strict=True), color=color, alpha=0.35, label=f"{algo} (published)" if i == 0 else None)
     for seed, pts in curves.items():
         ax.plot(*zip(*pts, strict=True), color="black", marker="o", label=f"ours, seed {seed}")
-    ax.set_xlabel("environment frames")
-    ax.set_ylabel("success rate" if metric == "success" else "episode return")
-    ax.set_title(task)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, ax, task, "success rate" if metric == "success" else "episode return", path)
 
 
 def main() -> None:
