@@ -106,14 +106,10 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
     reward / 10 on the others); the results also go to ``<run_dir>/eval.json``."""
     import json
 
+    from .offline import eval_task_ids
     from .trainer import evaluate, evaluate_tasks
 
-    ids = None
-    if cfg.eval_tasks is not None:
-        try:
-            ids = [env.task_index(t.strip()) for t in cfg.eval_tasks.split(",") if t.strip()]
-        except ValueError as e:
-            raise ConfigError(f"eval_tasks={cfg.eval_tasks!r}: {e}") from None
+    ids = eval_task_ids(cfg, env.tasks)
 
     def report(name: str, r: dict) -> None:
         print(f"{name}: reward {r['episode_reward']:.1f}, success {r['episode_success']:.2f}, "

@@ -46,17 +46,10 @@ def source_task_id(cfg: Config) -> int | None:
     """Task id in the source set whose embedding initialises the new task's (finetune_task: name or id)."""
     if cfg.finetune_task is None:
         return None
-    tasks = T.TASK_SETS[cfg.finetune_set]
-    key = cfg.finetune_task.strip()
-    if key.isdigit() and int(key) < len(tasks):
-        return int(key)
-    if key not in tasks:
-        import difflib
-
-        close = difflib.get_close_matches(key, tasks, n=3)
-        hint = f" Did you mean: {', '.join(close)}?" if close else ""
-        raise ConfigError(f"finetune_task={key!r} is not a task of {cfg.finetune_set}.{hint}")
-    return tasks.index(key)
+    try:
+        return T.task_index(T.TASK_SETS[cfg.finetune_set], cfg.finetune_task)
+    except ValueError as e:
+        raise ConfigError(f"finetune_task={cfg.finetune_task!r}: {e}") from None
 
 
 def load_pretrained(model: torch.nn.Module, ckpt: dict, cfg: Config) -> None:

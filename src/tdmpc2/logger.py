@@ -28,9 +28,10 @@ class CSVLog:
     when the file is reopened, and on resume rows after the resumed step are dropped (they will be produced
     again), by one atomic rewrite."""
 
-    def __init__(self, path: Path, fields: list[str] | None = None) -> None:
+    def __init__(self, path: Path, fields: list[str] | None = None, key: str = "agent_step") -> None:
         self.path = path
         self.fields = fields
+        self.key = key  # the column that orders rows (offline logs: iteration)
         self.rows: list[dict[str, Any]] = []
         if path.is_file():
             with open(path, newline="") as f:
@@ -38,11 +39,9 @@ class CSVLog:
                 self.fields = list(reader.fieldnames or []) or self.fields
                 self.rows = [r for r in reader if None not in r.values() and None not in r]
 
-    def truncate_after(self, agent_step: int | None) -> None:
-        """Keep rows up to ``agent_step`` (None: drop all) and rewrite the file atomically."""
-        self.rows = [] if agent_step is None else [
-            r for r in self.rows if int(float(r["agent_step"])) <= agent_step
-        ]
+    def truncate_after(self, step: int | None) -> None:
+        """Keep rows whose ``key`` column is at most ``step`` (None: drop all) and rewrite the file atomically."""
+        self.rows = [] if step is None else [r for r in self.rows if int(float(r[self.key])) <= step]
         self._rewrite()
 
     def append(self, row: dict[str, Any]) -> None:

@@ -11,7 +11,6 @@ row layout of :class:`~tdmpc2.buffer.ReplayBuffer` too. The released chunks are 
 
 from __future__ import annotations
 
-import csv
 import glob
 import json
 import signal
@@ -22,11 +21,12 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt_io
+from . import tasks as T
 from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError
 from .envs import MissingExtraError, make_env
-from .logger import Logger
+from .logger import CSVLog, Logger
 from .trainer import TrainResult, _metric_means, _raise_interrupt, evaluate_tasks, normalized_score, set_seed
 
 DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
@@ -117,17 +117,14 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
     return ReplayBuffer.from_episodes(data, cfg.horizon, cfg.batch_size, sampling=cfg.buffer_sampling, seed=cfg.seed)
 
 
-def _keep_rows(path: Path, keep) -> None:
-    """Rewrite a CSV log keeping the rows whose ``iteration`` passes ``keep``."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        fields, rows = reader.fieldnames or [], [r for r in reader if keep(int(r["iteration"]))]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
+def eval_task_ids(cfg: Config, tasks: tuple[str, ...]) -> list[int] | None:
+    """The ids of ``eval_tasks`` within a set's task list (None: every task)."""
+    if cfg.eval_tasks is None:
+        return None
+    try:
+        return T.task_list(tasks, cfg.eval_tasks)
+    except ValueError as e:
+        raise ConfigError(f"eval_tasks={cfg.eval_tasks!r}: {e}") from None
 
 
 class OfflineTrainer:
@@ -151,12 +148,7 @@ class OfflineTrainer:
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
         set_seed(cfg.seed)
         self.env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
-        self.eval_ids = None
-        if cfg.eval_tasks is not None:
-            try:
-                self.eval_ids = [self.env.task_index(t.strip()) for t in cfg.eval_tasks.split(",") if t.strip()]
-            except ValueError as e:
-                raise ConfigError(f"eval_tasks={cfg.eval_tasks!r}: {e}") from None
+        self.eval_ids = eval_task_ids(cfg, self.env.tasks)
         self.agent = TDMPC2(cfg, self.spec)
         self.buffer = load_dataset(cfg, self.spec, max_rows=max_rows)
         self.step = 0
@@ -169,18 +161,13 @@ class OfflineTrainer:
         self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates")
         ckpt_io.atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n",
                                   self.run_dir / "config.json")
-        self.eval_csv = self.run_dir / "eval.csv"
-        self.train_csv = self.run_dir / "train.csv"
-        if not cfg.save_csv:
-            self.eval_csv = self.train_csv = None
-        elif not resumed:
-            for p in (self.eval_csv, self.train_csv):
-                p.unlink(missing_ok=True)
-        else:
-            # Rows written after the checkpoint (a killed run) are dropped: they are redone from it.
-            done = {e["iteration"] for e in self.evals}
-            _keep_rows(self.eval_csv, lambda it: it in done)
-            _keep_rows(self.train_csv, lambda it: it <= self.step)
+        self.csv: dict[str, CSVLog] = {}
+        if cfg.save_csv:
+            for name in ("eval", "train"):
+                self.csv[name] = CSVLog(self.run_dir / f"{name}.csv", key="iteration")
+                # A fresh run starts empty files; a resumed one drops the rows written after its checkpoint (a
+                # killed run), which are produced again.
+                self.csv[name].truncate_after(self.step if resumed else None)
         self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
                          f"transitions; batch_size={cfg.batch_size}"
                          + (f"; resumed at update {self.step:,}" if resumed else ""))
@@ -190,8 +177,11 @@ class OfflineTrainer:
         return {"step": step, "num_updates": step, "episodes": 0, "evals": self.evals,
                 "elapsed": self.elapsed_before + time.time() - self._t0}
 
-    def _save(self, step: int) -> None:
-        ckpt_io.atomic_save(ckpt_io.make_checkpoint(self.agent, self._state(step)), self.ckpt_path)
+    def _save(self, step: int, *also: str) -> None:
+        """models/checkpoint.pt (for resume), and the same checkpoint under the names ``also``."""
+        state = ckpt_io.make_checkpoint(self.agent, self._state(step))
+        for path in (self.ckpt_path, *(self.run_dir / "models" / name for name in also)):
+            ckpt_io.atomic_save(state, path)
 
     def _restore(self) -> None:
         ckpt = ckpt_io.load_file(self.ckpt_path)
@@ -204,16 +194,10 @@ class OfflineTrainer:
         self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step])
 
     # -- logging ---------------------------------------------------------------------------------------------
-    @staticmethod
-    def _append(path: Path | None, row: dict) -> None:
-        if path is None:  # save_csv=false
-            return
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
+    def _log(self, name: str, row: dict, step: int) -> None:
+        if name in self.csv:
+            self.csv[name].append(row)
+        self.logger.log("pretrain" if name == "eval" else name, row, step)
 
     def _eval(self, step: int) -> None:
         if self.cfg.eval_episodes == 0:
@@ -226,8 +210,7 @@ class OfflineTrainer:
         row["elapsed_time"] = self.elapsed_before + time.time() - self._t0
         self.evals.append({"iteration": step, "normalized_score": out["normalized_score"],
                            "tasks": {n: normalized_score(n, r) for n, r in out["tasks"].items()}})
-        self._append(self.eval_csv, row)
-        self.logger.log("pretrain", row, step)
+        self._log("eval", row, step)
         self.logger.info(f"eval | iteration {step:,} | normalized score {out['normalized_score']:.2f} over "
                          f"{len(out['tasks'])} tasks | {row['elapsed_time']:.0f} s")
 
@@ -246,17 +229,14 @@ class OfflineTrainer:
                 if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
                     self._eval(step)
                     if step > 0 and cfg.save_agent:
-                        ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._state(step)),
-                                            self.run_dir / "models" / f"{step}.pt")
-                        self._save(step)
+                        self._save(step, f"{step}.pt")
                 metrics.append(agent.update(self.buffer.sample()))
                 step += 1
                 if step % log_every == 0:
                     row = {"iteration": step, **_metric_means(metrics),
                            "elapsed_time": self.elapsed_before + time.time() - self._t0}
                     metrics = []
-                    self._append(self.train_csv, row)
-                    self.logger.log("train", row, step)
+                    self._log("train", row, step)
                 self.logger.progress(step)
         except KeyboardInterrupt:
             interrupted = True
@@ -270,8 +250,7 @@ class OfflineTrainer:
         finally:
             signal.signal(signal.SIGTERM, prev_handler)
         if not interrupted and cfg.save_agent:
-            self._save(step)
-            ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._state(step)), self.run_dir / "models" / "final.pt")
+            self._save(step, "final.pt")
         self.env.close()
         self.logger.close()
         (self.run_dir / "evals.json").write_text(json.dumps(self.evals, indent=1))

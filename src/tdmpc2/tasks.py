@@ -84,3 +84,27 @@ def task_set_facts(name: str) -> dict:
         # agent steps per episode: DMControl 500, Meta-World 100 (spec §2.11)
         "episode_lengths": [100 if t.startswith("mw-") else 500 for t in tasks],
     }
+
+
+def task_index(tasks: tuple[str, ...] | list[str], task: int | str) -> int:
+    """Id of a task (a name or an id, as int or digit string) within the task list of a set; ValueError naming
+    close matches or the valid id range otherwise."""
+    n = len(tasks)
+    if isinstance(task, str) and not task.strip().lstrip("-").isdigit():
+        name = task.strip()
+        if name not in tasks:
+            import difflib
+
+            close = difflib.get_close_matches(name, tasks, n=3)
+            hint = f" Did you mean: {', '.join(close)}?" if close else ""
+            raise ValueError(f"task {name!r} is not in this set of {n} tasks.{hint}")
+        return list(tasks).index(name)
+    i = int(task)
+    if not 0 <= i < n:
+        raise ValueError(f"task id {i} is out of range for a set of {n} tasks (0..{n - 1})")
+    return i
+
+
+def task_list(tasks: tuple[str, ...] | list[str], text: str) -> list[int]:
+    """Ids of a comma-separated list of task names or ids (``eval_tasks=mw-reach,3``)."""
+    return [task_index(tasks, t) for t in text.split(",") if t.strip()]

@@ -44,19 +44,7 @@ class MultitaskEnv(gym.Env):
 
     def task_index(self, task: int | str) -> int:
         """Task id of a name or id of this set; a clear error for anything else."""
-        if isinstance(task, str) and not task.lstrip("-").isdigit():
-            if task not in self.tasks:
-                import difflib
-
-                close = difflib.get_close_matches(task, self.tasks, n=3)
-                hint = f" Did you mean: {', '.join(close)}?" if close else ""
-                raise ValueError(f"task {task!r} is not in this set of {len(self.tasks)} tasks.{hint}")
-            return self.tasks.index(task)
-        i = int(task)
-        if not 0 <= i < len(self.tasks):
-            n = len(self.tasks)
-            raise ValueError(f"task id {i} is out of range for a set of {n} tasks (0..{n - 1})")
-        return i
+        return T.task_index(self.tasks, task)
 
     def env(self, task: int | str) -> gym.Env:
         """The single-task env of a task (built on first use)."""
@@ -77,9 +65,6 @@ class MultitaskEnv(gym.Env):
 
     def pad(self, obs: np.ndarray) -> np.ndarray:
         """A task's observation zero-padded to the set's size."""
-        return self._pad(obs)
-
-    def _pad(self, obs: np.ndarray) -> np.ndarray:
         out = np.zeros(self.obs_dim, dtype=np.float32)
         out[: obs.shape[0]] = obs
         return out
@@ -89,13 +74,13 @@ class MultitaskEnv(gym.Env):
             self.task_id = self.task_index(options["task"])
         obs, info = self.env(self.task_id).reset(seed=seed)
         info["task"] = self.task_id
-        return self._pad(obs), info
+        return self.pad(obs), info
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float32)[: self.action_dims[self.task_id]]
         obs, reward, terminated, truncated, info = self._envs[self.task_id].step(a)
         info["task"] = self.task_id
-        return self._pad(obs), reward, terminated, truncated, info
+        return self.pad(obs), reward, terminated, truncated, info
 
     def render(self):
         return self.env(self.task_id).unwrapped.render()
