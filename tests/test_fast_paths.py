@@ -88,7 +88,8 @@ def test_compiled_update_and_plan_match_eager():
     counters.clear()
     torch.manual_seed(0)
     eager = TDMPC2(parse_overrides(tiny_overrides()), SPEC)
-    comp = TDMPC2(parse_overrides(tiny_overrides(compile="true")), SPEC)
+    # fused_kernels=false: the fused kernels draw their dropout masks differently (tested in test_kernels.py)
+    comp = TDMPC2(parse_overrides(tiny_overrides(compile="true", fused_kernels="false")), SPEC)
     comp.load_state_dict(eager.state_dict())
     for layer in (*eager.model.Qs.layers, eager.model.reward[-1]):
         torch.nn.init.normal_(layer.weight, std=0.05)

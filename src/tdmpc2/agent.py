@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from . import kernels
 from . import math as tmath
 from .config import Config, discount_for
 from .envs.spec import EnvSpec
@@ -69,7 +70,14 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
     dtype = cfg.dtype
     if dtype == "auto":
         dtype = "bfloat16" if on_cpu and compile_ and cpu_has_bf16() else "float32"
-    return cfg.replace(compile=compile_, dtype=dtype)
+    fused = cfg.fused_kernels
+    if fused is None:
+        fused = on_cpu and compile_ and kernels.available()
+    elif fused and not on_cpu:
+        raise ValueError("fused_kernels=true is a CPU kernel; on this device use fused_kernels=auto or false")
+    elif fused and not kernels.available():
+        raise RuntimeError("fused_kernels=true, but the C++ kernels could not be built (see the warning above)")
+    return cfg.replace(compile=compile_, dtype=dtype, fused_kernels=fused)
 
 
 def is_episodic(cfg: Config, spec: EnvSpec) -> bool:
@@ -100,6 +108,7 @@ class TDMPC2:
             cfg, spec.obs_shape, spec.action_dim,
             action_dims=list(spec.action_dims) if spec.multitask else None, episodic=self.episodic,
         ).to(self.device)
+        self.model.set_fused_kernels(cfg.fused_kernels)
         self.model.eval()
         # Fused Adam (one kernel over all parameters) on CPU and CUDA; the optimizer steps run eager in every mode.
         self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, fused=True)

@@ -166,6 +166,9 @@ class Config:
     # instructions; on a GPU float32 eager (not yet measured there). See agent.resolve_fast_path.
     compile: bool | None = None  # reference: true (CUDA graphs)
     dtype: str = "auto"  # compute dtype: auto, float32 or bfloat16 (autocast, float32 master weights)
+    # Hand-written C++ LayerNorm + Mish kernels (tdmpc2.kernels; CPU only, built on first use). auto: on with
+    # compile on a CPU where they build.
+    fused_kernels: bool | None = None
     resume: bool = False
     checkpoint_freq: int | None = None  # agent steps between checkpoints; None: eval_freq
     save_buffer: bool = False  # include the replay buffer in checkpoints (needed for an exact resume)
@@ -248,7 +251,7 @@ NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed", "eval_episodes")
 
 _ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")
 _NONE = {"none", "null", "???", "~", ""}
-AUTO_KEYS = {"compile"}  # keys where "auto" means None (chosen at run time)
+AUTO_KEYS = {"compile", "fused_kernels"}  # keys where "auto" means None (chosen at run time)
 _TRUE = {"true", "1", "yes", "on"}
 _FALSE = {"false", "0", "no", "off"}
 

@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import kernels
+
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish, x * tanh(softplus(x)).
@@ -50,18 +52,35 @@ class SimNorm(nn.Module):
         return f"dim={self.dim}"
 
 
+def use_fused_kernel(x: torch.Tensor, enabled: bool) -> bool:
+    """Whether a LayerNorm + Mish is computed by the fused C++ kernel (tdmpc2.kernels): only where enabled
+    (``fused_kernels``), on CPU tensors. A trace-time decision on the device, never on tensor values."""
+    return enabled and x.device.type == "cpu"
+
+
 class NormedLinear(nn.Linear):
     """Linear -> (Dropout) -> LayerNorm -> activation. Parameter names (weight, bias, ln.weight, ln.bias) match the
-    reference so that its checkpoints map one to one."""
+    reference so that its checkpoints map one to one.
+
+    ``fused`` (set by ``WorldModel.set_fused_kernels``): LayerNorm + Mish by the fused kernel, output in the input's
+    dtype (under bf16 autocast bf16, which the next Linear would cast to anyway).
+    """
 
     def __init__(self, in_features: int, out_features: int, dropout: float = 0.0, act: nn.Module | None = None):
         super().__init__(in_features, out_features)
         self.ln = nn.LayerNorm(out_features)
         self.act = act if act is not None else Mish()
         self.dropout = nn.Dropout(dropout) if dropout > 0 else None
+        self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = super().forward(x)
+        if isinstance(self.act, Mish) and use_fused_kernel(x, self.fused):
+            p = self.dropout.p if self.dropout is not None and self.training else 0.0
+            y = kernels.ln_mish(
+                x.reshape(1, -1, x.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), dropout=p
+            )
+            return y.view(x.shape)
         if self.dropout is not None:
             x = self.dropout(x)
         return self.act(self.ln(x))
@@ -118,6 +137,7 @@ class EnsembleLinear(nn.Module):
             self.ln.weight = nn.Parameter(torch.ones(num, out_features))
             self.ln.bias = nn.Parameter(torch.zeros(num, out_features))
         self.dropout = dropout
+        self.fused = False  # LayerNorm + Mish by the fused kernel (see NormedLinear)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -151,6 +171,8 @@ class EnsembleLinear(nn.Module):
             y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
         if g is None:
             return y
+        if use_fused_kernel(y, self.fused):
+            return kernels.ln_mish(y, g, beta, dropout=self.dropout if self.training else 0.0)
         if self.dropout > 0:
             y = F.dropout(y, self.dropout, self.training)
         y = F.layer_norm(y, (self.out_features,)) * g.unsqueeze(1) + beta.unsqueeze(1)

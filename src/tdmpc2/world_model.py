@@ -105,6 +105,14 @@ class WorldModel(nn.Module):
         sizes["total"] = sum(sizes.values())
         return sizes
 
+    def set_fused_kernels(self, enabled: bool) -> None:
+        """Compute every LayerNorm + Mish (all hidden layers) with the fused CPU kernel (tdmpc2.kernels)."""
+        from .nn import EnsembleLinear, NormedLinear
+
+        for m in self.modules():
+            if isinstance(m, NormedLinear | EnsembleLinear):
+                m.fused = enabled
+
     @torch.no_grad()
     def soft_update_target(self, tau: float) -> None:
         """target <- target + tau * (online - target), every update (spec §2.5 step 8)."""

@@ -1,0 +1,379 @@
+// Fused LayerNorm + affine + Mish for the CPU, forward and backward (tdmpc2.kernels builds and loads this file).
+//
+// Why: every hidden layer of TD-MPC2 is Linear -> LayerNorm -> Mish. Inductor splits LayerNorm + Mish into four or
+// five passes over the activations (mean, variance, normalise, Mish), each an OpenMP loop with a barrier, and costs
+// about 1.1 ns per element on a 2-core AVX-512 CPU; these kernels do one row at a time while the row sits in L1
+// (about 0.3 ns per element), which is most of the remaining time of a planning call (BENCHMARKS.md).
+//
+// x: contiguous (G, R, D) when groups_first, else (R, G, D), float32 or bfloat16; weight, bias: (G, D) float32 (one
+// LayerNorm affine per group: G = 1 for a plain layer, G = ensemble members for the fused Q-functions). Statistics and Mish are computed in float32; the
+// output has x's dtype. eps = 1e-5 (torch.nn.LayerNorm's default).
+//
+// Optional dropout before the LayerNorm (the first Q layer, spec §2.1): element c of x is kept with probability 1 - p
+// and scaled by 1 / (1 - p); the mask is a counter-based hash of (c, seed), so the backward regenerates it instead of
+// storing it, and no mask tensor is drawn at all (torch's CPU generator costs ~4.6 ns per element, which was about a
+// sixth of a model_size=1 update). The seed is a 64-bit integer tensor drawn from torch's generator per call.
+//
+// Mish(v) = v * tanh(softplus(v)) = v * n / (n + 2) with n = e (e + 2), e = exp(min(v, 20)); its derivative is
+// n / (n + 2) + 4 v e (e + 1) / (n + 2)^2 (same algebra as tdmpc2.nn.mish).
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr float kEps = 1e-5f;
+
+// Dropout mask: lowbias32 (C. Wellons' 32-bit integer hash, two rounds keyed by the seed's halves) of the element's
+// flat index; kept where the hash >= p * 2^32.
+struct Dropout {
+  uint32_t k0 = 0, k1 = 0, thresh = 0;
+  float scale = 1.0f;
+  bool on = false;
+};
+inline uint32_t hash32(uint32_t x) {
+  x ^= x >> 16;
+  x *= 0x7feb352dU;
+  x ^= x >> 15;
+  x *= 0x846ca68bU;
+  x ^= x >> 16;
+  return x;
+}
+inline uint32_t mask_bits(const Dropout& d, uint64_t c) {
+  return hash32(hash32(static_cast<uint32_t>(c) ^ d.k0) ^ (d.k1 + static_cast<uint32_t>(c >> 32) * 0x9e3779b9U));
+}
+inline float drop_s(const Dropout& d, uint64_t c, float v) { return mask_bits(d, c) >= d.thresh ? v * d.scale : 0.0f; }
+
+Dropout make_dropout(double p, const c10::optional<at::Tensor>& seed) {
+  Dropout d;
+  if (p <= 0.0) return d;
+  TORCH_CHECK(p < 1.0, "dropout probability must be < 1");
+  TORCH_CHECK(seed.has_value() && seed->numel() == 1, "dropout needs a one-element seed tensor");
+  const uint64_t s = static_cast<uint64_t>(seed->to(at::kLong).item<int64_t>());
+  d.k0 = static_cast<uint32_t>(s);
+  d.k1 = static_cast<uint32_t>(s >> 32);
+  d.thresh = static_cast<uint32_t>(std::min(p * 4294967296.0, 4294967295.0));
+  d.scale = static_cast<float>(1.0 / (1.0 - p));
+  d.on = true;
+  return d;
+}
+
+// ---- per-element helpers (scalar; the AVX-512 path below has vector twins) ----
+inline float to_f(float v) { return v; }
+inline float to_f(at::BFloat16 v) { return static_cast<float>(v); }
+template <typename T> inline T from_f(float v) { return static_cast<T>(v); }
+
+inline float mish_s(float v) {
+  const float e = std::exp(std::min(v, 20.0f));
+  const float n = e * (e + 2.0f);
+  return v * n / (n + 2.0f);
+}
+inline float dmish_s(float v) {
+  const float e = std::exp(std::min(v, 20.0f));
+  const float n = e * (e + 2.0f);
+  const float q = 1.0f / (n + 2.0f);
+  return n * q + 4.0f * v * e * (e + 1.0f) * q * q;
+}
+
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+constexpr int64_t W = 16;
+// exp on [-87, 20] (callers clamp): 2^k * p(r), |r| <= ln2 / 2, Cephes' degree-6 polynomial (about 1 ulp).
+inline __m512 exp_v(__m512 x) {
+  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(20.0f));
+  const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693359375f), x);
+  r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 p = _mm512_set1_ps(1.9875691500e-4f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
+  p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+  return _mm512_scalef_ps(p, k);
+}
+inline __m512 load_v(const float* p) { return _mm512_loadu_ps(p); }
+inline __m512 load_v(const at::BFloat16* p) {
+  const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p));
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
+}
+inline void store_v(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
+inline void store_v(at::BFloat16* p, __m512 v) {
+  // Round to nearest even (as torch's float -> bfloat16 conversion); NaN stays NaN.
+  const __m512i u = _mm512_castps_si512(v);
+  const __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
+  __m512i r = _mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+  const __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
+  r = _mm512_mask_mov_epi32(r, nan, _mm512_set1_epi32(0x7fc00000));
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), _mm512_cvtepi32_epi16(_mm512_srli_epi32(r, 16)));
+}
+inline float hsum(__m512 v) { return _mm512_reduce_add_ps(v); }
+inline __m512i hash32_v(__m512i x) {
+  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(0x7feb352d));
+  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 15));
+  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(static_cast<int>(0x846ca68bU)));
+  return _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+}
+// x * mask * scale for the 16 elements with flat indices c .. c + 15 (same bits as mask_bits).
+inline __m512 drop_v(const Dropout& d, uint64_t c, __m512 v) {
+  const __m512i idx = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(static_cast<uint32_t>(c))),
+                                       _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15));
+  // The high word of c + lane: lanes past a 2^32 boundary carry (idx wrapped below the start).
+  const __m512i hi = _mm512_add_epi32(
+      _mm512_set1_epi32(static_cast<int>(static_cast<uint32_t>(c >> 32))),
+      _mm512_maskz_set1_epi32(_mm512_cmplt_epu32_mask(idx, _mm512_set1_epi32(static_cast<int>(static_cast<uint32_t>(c)))), 1));
+  const __m512i k1 = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(d.k1)),
+                                      _mm512_mullo_epi32(hi, _mm512_set1_epi32(static_cast<int>(0x9e3779b9U))));
+  const __m512i h = hash32_v(_mm512_xor_si512(hash32_v(_mm512_xor_si512(idx, _mm512_set1_epi32(static_cast<int>(d.k0)))), k1));
+  const __mmask16 keep = _mm512_cmpge_epu32_mask(h, _mm512_set1_epi32(static_cast<int>(d.thresh)));
+  return _mm512_maskz_mul_ps(keep, v, _mm512_set1_ps(d.scale));
+}
+#else
+constexpr int64_t W = 0;  // no vector path: the scalar loops below do all elements (gcc vectorises some)
+#endif
+
+// Mean and 1/std of row x in one pass: sums of (x - x[0]) and its square. The shift by the row's first element keeps
+// E[d^2] - E[d]^2 free of cancellation when |mean| >> std (agrees with ATen's Welford to ~1e-7 in float32, tested).
+template <typename T>
+inline void row_stats(const T* x, int64_t D, float& mean, float& rstd) {
+  const float k = to_f(x[0]);
+  int64_t j = 0;
+  float s = 0.0f, ss = 0.0f;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vk = _mm512_set1_ps(k);
+  __m512 a = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+  for (; j + W <= D; j += W) {
+    const __m512 d = _mm512_sub_ps(load_v(x + j), vk);
+    a = _mm512_add_ps(a, d);
+    a2 = _mm512_fmadd_ps(d, d, a2);
+  }
+  s = hsum(a);
+  ss = hsum(a2);
+#endif
+  for (; j < D; ++j) {
+    const float d = to_f(x[j]) - k;
+    s += d;
+    ss += d * d;
+  }
+  const float inv_d = 1.0f / static_cast<float>(D);
+  const float m = s * inv_d;
+  mean = k + m;
+  rstd = 1.0f / std::sqrt(std::max(ss * inv_d - m * m, 0.0f) + kEps);
+}
+
+// x * mask * scale of row i (flat indices i * D ..) into a float32 buffer.
+template <typename T>
+inline void drop_row(const Dropout& d, const T* xr, uint64_t c0, int64_t D, float* out) {
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  for (; j + W <= D; j += W) store_v(out + j, drop_v(d, c0 + j, load_v(xr + j)));
+#endif
+  for (; j < D; ++j) out[j] = drop_s(d, c0 + j, to_f(xr[j]));
+}
+
+// One row of the forward: yr = mish(layer_norm(xr) * wg + bg).
+template <typename TI, typename TO>
+inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, int64_t D) {
+  float mean, rstd;
+  row_stats(xr, D, mean, rstd);
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd), two = _mm512_set1_ps(2.0f);
+  for (; j + W <= D; j += W) {
+    const __m512 xh = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
+    const __m512 v = _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j));
+    const __m512 e = exp_v(v);
+    const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
+    store_v(yr + j, _mm512_mul_ps(v, _mm512_div_ps(n, _mm512_add_ps(n, two))));
+  }
+#endif
+  for (; j < D; ++j) yr[j] = from_f<TO>(mish_s((to_f(xr[j]) - mean) * rstd * wg[j] + bg[j]));
+}
+
+// One row of the backward: dx (float32, into dxh) of the LayerNorm input, accumulating dweight / dbias into gwg, gbg.
+template <typename TI, typename TG>
+inline void backward_row(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg,
+                         float* xh, float* dxh, int64_t D) {
+  float mean, rstd;
+  row_stats(xr, D, mean, rstd);
+  float s1 = 0.0f, s2 = 0.0f;  // sums of dxhat and dxhat * xhat over the row
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd);
+  const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f), four = _mm512_set1_ps(4.0f);
+  __m512 a1 = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+  for (; j + W <= D; j += W) {
+    const __m512 xhat = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
+    const __m512 wv = load_v(wg + j);
+    const __m512 v = _mm512_fmadd_ps(xhat, wv, load_v(bg + j));
+    const __m512 e = exp_v(v);
+    const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
+    const __m512 q = _mm512_div_ps(one, _mm512_add_ps(n, two));
+    const __m512 t = _mm512_mul_ps(_mm512_mul_ps(four, v), _mm512_mul_ps(e, _mm512_add_ps(e, one)));
+    const __m512 dm = _mm512_fmadd_ps(t, _mm512_mul_ps(q, q), _mm512_mul_ps(n, q));
+    const __m512 dv = _mm512_mul_ps(load_v(gr + j), dm);
+    store_v(gwg + j, _mm512_fmadd_ps(dv, xhat, load_v(gwg + j)));
+    store_v(gbg + j, _mm512_add_ps(dv, load_v(gbg + j)));
+    const __m512 d = _mm512_mul_ps(dv, wv);
+    a1 = _mm512_add_ps(a1, d);
+    a2 = _mm512_fmadd_ps(d, xhat, a2);
+    store_v(xh + j, xhat);
+    store_v(dxh + j, d);
+  }
+  s1 = hsum(a1);
+  s2 = hsum(a2);
+#endif
+  for (; j < D; ++j) {
+    const float xhat = (to_f(xr[j]) - mean) * rstd;
+    const float v = xhat * wg[j] + bg[j];
+    const float dv = to_f(gr[j]) * dmish_s(v);
+    gwg[j] += dv * xhat;
+    gbg[j] += dv;
+    xh[j] = xhat;
+    dxh[j] = dv * wg[j];
+    s1 += dxh[j];
+    s2 += dxh[j] * xhat;
+  }
+  const float m1 = s1 / static_cast<float>(D), m2 = s2 / static_cast<float>(D);
+  j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vm1 = _mm512_set1_ps(m1), vm2 = _mm512_set1_ps(m2);
+  for (; j + W <= D; j += W) {
+    const __m512 d = _mm512_sub_ps(_mm512_sub_ps(load_v(dxh + j), vm1), _mm512_mul_ps(load_v(xh + j), vm2));
+    store_v(dxh + j, _mm512_mul_ps(d, vr));
+  }
+#endif
+  for (; j < D; ++j) dxh[j] = (dxh[j] - m1 - xh[j] * m2) * rstd;
+}
+
+template <typename T>
+void forward_impl(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b, bool groups_first,
+                  const Dropout& drop, at::Tensor& y) {
+  const int64_t D = x.size(2), G = w.size(0), R = x.size(0) * x.size(1) / G;
+  const T* xp = x.const_data_ptr<T>();
+  T* yp = y.mutable_data_ptr<T>();
+  const float* wp = w.const_data_ptr<float>();
+  const float* bp = b.const_data_ptr<float>();
+  at::parallel_for(0, G * R, std::max<int64_t>(1, 8192 / D), [&](int64_t begin, int64_t end) {
+    std::vector<float> buf(drop.on ? D : 0);
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t grp = groups_first ? i / R : i % G;
+      if (drop.on) {
+        drop_row(drop, xp + i * D, static_cast<uint64_t>(i * D), D, buf.data());
+        forward_row(buf.data(), yp + i * D, wp + grp * D, bp + grp * D, D);
+      } else {
+        forward_row(xp + i * D, yp + i * D, wp + grp * D, bp + grp * D, D);
+      }
+    }
+  });
+}
+
+template <typename T>
+void backward_impl(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& w, const at::Tensor& b,
+                   bool groups_first, const Dropout& drop, at::Tensor& gx, at::Tensor& gw_part,
+                   at::Tensor& gb_part) {
+  const int64_t D = x.size(2), G = w.size(0), R = x.size(0) * x.size(1) / G;
+  const T* gyp = gy.const_data_ptr<T>();
+  const T* xp = x.const_data_ptr<T>();
+  T* gxp = gx.mutable_data_ptr<T>();
+  const float* wp = w.const_data_ptr<float>();
+  const float* bp = b.const_data_ptr<float>();
+  float* gwp = gw_part.mutable_data_ptr<float>();  // (threads, G, D), zero-initialised
+  float* gbp = gb_part.mutable_data_ptr<float>();
+  at::parallel_for(0, G * R, std::max<int64_t>(1, 8192 / D), [&](int64_t begin, int64_t end) {
+    const int64_t tid = at::get_thread_num();
+    std::vector<float> buf((drop.on ? 3 : 2) * D);
+    float* xh = buf.data();  // xhat of the row
+    float* dxh = xh + D;     // dxhat, then the gradient of the LayerNorm input
+    float* xd = dxh + D;     // the dropped-out input row (dropout only)
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t grp = groups_first ? i / R : i % G;
+      const float* wg = wp + grp * D;
+      const float* bg = bp + grp * D;
+      float* gwg = gwp + (tid * G + grp) * D;
+      float* gbg = gbp + (tid * G + grp) * D;
+      const uint64_t c0 = static_cast<uint64_t>(i * D);
+      if (drop.on) {
+        drop_row(drop, xp + i * D, c0, D, xd);
+        backward_row(static_cast<const float*>(xd), gyp + i * D, wg, bg, gwg, gbg, xh, dxh, D);
+        drop_row(drop, static_cast<const float*>(dxh), c0, D, dxh);  // the same mask and scale
+      } else {
+        backward_row(xp + i * D, gyp + i * D, wg, bg, gwg, gbg, xh, dxh, D);
+      }
+      T* gxr = gxp + i * D;
+      int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+      for (; j + W <= D; j += W) store_v(gxr + j, load_v(dxh + j));
+#endif
+      for (; j < D; ++j) gxr[j] = from_f<T>(dxh[j]);
+    }
+  });
+}
+
+void check_inputs(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b, bool groups_first) {
+  TORCH_CHECK(x.device().is_cpu(), "tdmpc2::ln_mish is a CPU kernel");
+  TORCH_CHECK(x.dim() == 3 && x.is_contiguous(), "tdmpc2::ln_mish expects a contiguous (G, R, D) input");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kBFloat16,
+              "tdmpc2::ln_mish supports float32 and bfloat16 inputs");
+  TORCH_CHECK(w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat, "LayerNorm weight/bias must be float32");
+  TORCH_CHECK(w.is_contiguous() && b.is_contiguous() && w.dim() == 2 && b.sizes() == w.sizes() &&
+                  w.size(0) == x.size(groups_first ? 0 : 1) && w.size(1) == x.size(2),
+              "LayerNorm weight/bias must be contiguous (G, D) matching the input");
+}
+
+at::Tensor ln_mish(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, bool groups_first,
+                   double p, const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias, groups_first);
+  const Dropout drop = make_dropout(p, seed);
+  at::Tensor y = at::empty_like(x);
+  if (x.scalar_type() == at::kFloat) {
+    forward_impl<float>(x, weight, bias, groups_first, drop, y);
+  } else {
+    forward_impl<at::BFloat16>(x, weight, bias, groups_first, drop, y);
+  }
+  return y;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(const at::Tensor& grad, const at::Tensor& x,
+                                                                const at::Tensor& weight, const at::Tensor& bias,
+                                                                bool groups_first, double p,
+                                                                const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias, groups_first);
+  const Dropout drop = make_dropout(p, seed);
+  at::Tensor gy = grad.to(x.scalar_type()).contiguous();
+  TORCH_CHECK(gy.sizes() == x.sizes(), "gradient and input shapes differ");
+  at::Tensor gx = at::empty_like(x);
+  const int64_t T = at::get_num_threads();
+  at::Tensor gw = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
+  at::Tensor gb = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
+  if (x.scalar_type() == at::kFloat) {
+    backward_impl<float>(gy, x, weight, bias, groups_first, drop, gx, gw, gb);
+  } else {
+    backward_impl<at::BFloat16>(gy, x, weight, bias, groups_first, drop, gx, gw, gb);
+  }
+  return {gx, gw.sum(0), gb.sum(0)};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(tdmpc2, m) {
+  m.def("ln_mish(Tensor x, Tensor weight, Tensor bias, bool groups_first, float p, Tensor? seed) -> Tensor");
+  m.def("ln_mish_backward(Tensor grad, Tensor x, Tensor weight, Tensor bias, bool groups_first, float p, "
+        "Tensor? seed) -> (Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(tdmpc2, CPU, m) {
+  m.impl("ln_mish", &ln_mish);
+  m.impl("ln_mish_backward", &ln_mish_backward);
+}

@@ -1,0 +1,143 @@
+"""Hand-written CPU kernels (``fused_kernels=true``): LayerNorm + affine + Mish in one pass, forward and backward.
+
+The C++ source (``csrc/ln_mish.cpp``) is compiled on first use with the system C++ compiler (``$CXX`` or ``g++``)
+against the installed torch, for this CPU's vector instructions, and cached under ``$TDMPC2_CACHE`` (default
+``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as ``torch.ops.tdmpc2.ln_mish`` with
+fake (shape) implementations and autograd, so they work eagerly, under ``torch.compile`` and under autocast.
+Where no compiler is available the build fails with a logged warning and the model falls back to the plain
+torch code (``available()`` is false); nothing else changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
+
+_SOURCE = Path(__file__).parent / "csrc" / "ln_mish.cpp"
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("TDMPC2_CACHE", Path.home() / ".cache" / "tdmpc2")) / "kernels"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build() -> Path:
+    """Compile the kernels (once per source, torch version and CPU) and return the shared library's path."""
+    cap = torch.backends.cpu.get_cpu_capability()  # "AVX512", "AVX2", "DEFAULT", ...
+    src = _SOURCE.read_bytes()
+    key = hashlib.sha256(b"|".join([src, torch.__version__.encode(), cap.encode(), _cpu_model().encode()]))
+    out_dir = _cache_dir() / key.hexdigest()[:16]
+    lib = out_dir / "libtdmpc2_kernels.so"
+    if lib.exists():
+        return lib
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set $CXX or install g++)")
+    torch_dir = Path(torch.__file__).parent
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-w"]
+    if platform.machine() in ("x86_64", "AMD64"):
+        flags.append("-march=native")  # built on the machine that runs it (the cache key includes the CPU)
+    if cap != "DEFAULT":
+        flags += [f"-DCPU_CAPABILITY={cap}", f"-DCPU_CAPABILITY_{cap}"]
+    flags.append(f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}")
+    includes = [f"-I{torch_dir / 'include'}", f"-I{torch_dir / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]
+    libs = [f"-L{torch_dir / 'lib'}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{torch_dir / 'lib'}"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=out_dir, suffix=".so", delete=False) as tmp:
+        tmp_path = Path(tmp.name)
+    cmd = [cxx, *flags, *includes, str(_SOURCE), "-o", str(tmp_path), *libs]
+    log.info("building tdmpc2's fused CPU kernels (once per machine): %s", " ".join(cmd))
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tmp_path.unlink(missing_ok=True)
+        raise RuntimeError(f"compiling {_SOURCE.name} failed:\n{proc.stderr[-2000:]}")
+    os.replace(tmp_path, lib)  # atomic: concurrent runs never load a half-written library
+    return lib
+
+
+def _register_python_parts() -> None:
+    @torch.library.register_fake("tdmpc2::ln_mish")
+    def _ln_mish_fake(x, weight, bias, groups_first, p, seed):
+        return torch.empty_like(x)
+
+    @torch.library.register_fake("tdmpc2::ln_mish_backward")
+    def _ln_mish_backward_fake(grad, x, weight, bias, groups_first, p, seed):
+        return torch.empty_like(x), torch.empty_like(weight), torch.empty_like(bias)
+
+    def setup_context(ctx, inputs, output):
+        x, weight, bias, groups_first, p, seed = inputs
+        ctx.save_for_backward(x, weight, bias, seed)
+        ctx.groups_first, ctx.p = groups_first, p
+
+    def backward(ctx, grad):
+        x, weight, bias, seed = ctx.saved_tensors
+        gx, gw, gb = torch.ops.tdmpc2.ln_mish_backward(grad, x, weight, bias, ctx.groups_first, ctx.p, seed)
+        return gx, gw, gb, None, None, None
+
+    torch.library.register_autograd("tdmpc2::ln_mish", backward, setup_context=setup_context)
+
+
+def available() -> bool:
+    """Build (first call only) and load the kernels; False, with one warning, where that is not possible."""
+    with _lock:
+        if "ok" not in _state:
+            try:
+                torch.ops.load_library(str(_build()))
+                _register_python_parts()
+                _state["ok"] = True
+            except Exception as exc:  # no compiler, unsupported platform, ...: fall back to plain torch
+                log.warning("fused_kernels: the C++ kernels are not available (%s); using plain torch ops", exc)
+                _state["ok"] = False
+        return bool(_state["ok"])
+
+
+def ln_mish(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
+    """mish(layer_norm(dropout(x)) * weight + bias) with one LayerNorm affine per group.
+
+    Args:
+        x: (G, R, D) pre-activations (G groups, e.g. ensemble members, or G = 1), float32 or bfloat16.
+        weight, bias: (G, D) LayerNorm affine parameters (float32).
+        dropout: drop probability (0: none). The mask is i.i.d. Bernoulli(1 - p) from a hash of the element index
+            and a seed drawn from torch's generator (so ``torch.manual_seed`` makes it reproducible), not the
+            masks ``F.dropout`` would draw.
+    Returns:
+        (G, R, D) in x's dtype. A transposed view of a contiguous (R, G, D) tensor (the shared-input Q layer) is
+        used in place without a copy.
+    """
+    weight, bias = weight.float().contiguous(), bias.float().contiguous()
+    seed = torch.randint(-(2**63), 2**63 - 1, (1,), dtype=torch.int64) if dropout > 0 else None
+    if x.is_contiguous():
+        return torch.ops.tdmpc2.ln_mish(x, weight, bias, True, dropout, seed)
+    xt = x.transpose(0, 1)
+    if xt.is_contiguous():
+        return torch.ops.tdmpc2.ln_mish(xt, weight, bias, False, dropout, seed).transpose(0, 1)
+    return torch.ops.tdmpc2.ln_mish(x.contiguous(), weight, bias, True, dropout, seed)
+
+
+def ln_mish_reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """The plain torch composition that :func:`ln_mish` fuses (float32 math, output in x's dtype)."""
+    y = F.layer_norm(x.float(), (x.shape[-1],)) * weight.float().unsqueeze(1) + bias.float().unsqueeze(1)
+    return F.mish(y).to(x.dtype)

@@ -1,0 +1,170 @@
+"""The fused C++ LayerNorm + Mish kernels (tdmpc2.kernels, ``fused_kernels=true``) against the plain torch code:
+forward and backward in float32 (to ~1e-6) and bfloat16 (to bf16 rounding), both group layouts, row lengths that
+are not a multiple of the vector width, dropout with the documented hash mask, and whole agents (plan and update)
+eagerly and compiled."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from tdmpc2 import kernels
+from tdmpc2.agent import TDMPC2, Batch
+from tdmpc2.config import parse_overrides
+from tdmpc2.envs import EnvSpec
+
+from .conftest import tiny_overrides
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="the C++ kernels do not build here")
+
+SPEC = EnvSpec(task="cartpole-swingup", domain="dmcontrol", obs_shape=(5,), action_dim=1, episode_length=500)
+
+
+def reference(x, w, b, mask=None, p=0.0):
+    """mish(layer_norm(x * mask / (1 - p)) * w + b) per group, float32 math: x (G, R, D), w/b (G, D)."""
+    x = x.float()
+    if mask is not None:
+        x = x * mask / (1 - p)
+    return F.mish(F.layer_norm(x, (x.shape[-1],)) * w.unsqueeze(1) + b.unsqueeze(1))
+
+
+def hash_mask(shape, seed: int, p: float, groups_first: bool = True) -> torch.Tensor:
+    """The kernel's dropout mask written out (lowbias32 of the flat element index, keyed by the seed's halves)."""
+    n = int(np.prod(shape))
+    c = np.arange(n, dtype=np.uint64)
+    s = np.uint64(seed % 2**64)
+    k0, k1 = np.uint32(s & np.uint64(0xFFFFFFFF)), np.uint32(s >> np.uint64(32))
+
+    def h(x):
+        x = x ^ (x >> np.uint32(16))
+        x = x * np.uint32(0x7FEB352D)
+        x = x ^ (x >> np.uint32(15))
+        x = x * np.uint32(0x846CA68B)
+        return x ^ (x >> np.uint32(16))
+
+    with np.errstate(over="ignore"):
+        lo, hi = (c & np.uint64(0xFFFFFFFF)).astype(np.uint32), (c >> np.uint64(32)).astype(np.uint32)
+        u = h(h(lo ^ k0) ^ (k1 + hi * np.uint32(0x9E3779B9)))
+    keep = u >= np.uint32(min(p * 2**32, 2**32 - 1))
+    return torch.from_numpy(keep.reshape(shape).astype(np.float32))
+
+
+def rel_err(a, b):
+    return ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-12)).item()
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 5e-6), (torch.bfloat16, 2e-2)])
+@pytest.mark.parametrize("G,R,D,groups_first", [(1, 37, 384, True), (3, 20, 100, True), (2, 11, 48, False)])
+def test_forward_backward_match_torch(dtype, tol, G, R, D, groups_first):
+    torch.manual_seed(0)
+    shape = (G, R, D) if groups_first else (R, G, D)
+    x = (torch.randn(shape) * 3 + 1).to(dtype).requires_grad_()
+    w, b = torch.randn(G, D).requires_grad_(), torch.randn(G, D).requires_grad_()
+    view = lambda t: t if groups_first else t.transpose(0, 1)  # the kernel's (G, R, D) view of the input
+    y = kernels.ln_mish(view(x), w, b)
+    assert y.dtype == dtype and y.shape == (G, R, D)
+    x2, w2, b2 = (t.detach().float().clone().requires_grad_() for t in (x, w, b))
+    y2 = reference(view(x2), w2, b2)
+    assert rel_err(y, y2) < tol
+    gy = torch.randn(G, R, D)
+    (y.float() * gy).sum().backward()
+    (y2 * gy.to(dtype).float()).sum().backward()
+    for got, want in ((x.grad, x2.grad), (w.grad, w2.grad), (b.grad, b2.grad)):
+        assert rel_err(got, want) < 2 * tol
+
+
+def test_dropout_mask_is_the_documented_hash():
+    torch.manual_seed(0)
+    G, R, D, p, seed = 2, 50, 96, 0.1, -1234567890123
+    x = torch.randn(G, R, D, requires_grad=True)
+    w, b = torch.randn(G, D, requires_grad=True), torch.randn(G, D, requires_grad=True)
+    seed_t = torch.tensor([seed])
+    y = torch.ops.tdmpc2.ln_mish(x, w, b, True, p, seed_t)
+    mask = hash_mask((G, R, D), seed, p)
+    assert abs(1 - mask.mean().item() - p) < 0.02  # Bernoulli(1 - p) keep rate
+    x2, w2, b2 = (t.detach().clone().requires_grad_() for t in (x, w, b))
+    y2 = reference(x2, w2, b2, mask, p)
+    assert rel_err(y, y2) < 5e-6
+    gy = torch.randn_like(y)
+    gx, gw, gb = torch.ops.tdmpc2.ln_mish_backward(gy, x, w, b, True, p, seed_t)
+    (y2 * gy).sum().backward()
+    for got, want in ((gx, x2.grad), (gw, w2.grad), (gb, b2.grad)):
+        assert rel_err(got, want) < 1e-5
+    assert torch.equal(gx == 0, mask == 0) or (gx[mask == 0] == 0).all()  # dropped elements get no gradient
+    # a new seed per call (drawn from torch's generator): different masks, reproducible under manual_seed
+    torch.manual_seed(5)
+    a = kernels.ln_mish(x, w, b, dropout=0.5)
+    torch.manual_seed(5)
+    assert torch.equal(a, kernels.ln_mish(x, w, b, dropout=0.5))
+    assert not torch.equal(a, kernels.ln_mish(x, w, b, dropout=0.5))
+
+
+def agent_pair(**extra):
+    torch.manual_seed(0)
+    plain = TDMPC2(parse_overrides(tiny_overrides(fused_kernels="false", **extra)), SPEC)
+    fused = TDMPC2(parse_overrides(tiny_overrides(fused_kernels="true", **extra)), SPEC)
+    for layer in (*plain.model.Qs.layers, plain.model.reward[-1]):  # non-zero heads
+        torch.nn.init.normal_(layer.weight, std=0.05)
+    fused.load_state_dict(plain.state_dict())
+    assert fused.cfg.fused_kernels and not plain.cfg.fused_kernels
+    return plain, fused
+
+
+def batch(B=16):
+    torch.manual_seed(2)
+    return Batch(obs=torch.randn(4, B, 5), action=torch.rand(3, B, 1) * 2 - 1, reward=torch.rand(3, B, 1),
+                 terminated=torch.zeros(3, B, 1))
+
+
+def test_fused_agent_matches_plain_eager():
+    """dropout=0: the fused kernels change nothing but rounding (plan, losses, updated weights)."""
+    plain, fused = agent_pair(dropout=0)
+    b, obs = batch(), torch.randn(1, 5)
+    for i in range(2):
+        torch.manual_seed(10 + i)
+        m_p = plain.update(b)
+        torch.manual_seed(10 + i)
+        m_f = fused.update(b)
+        for key in ("consistency_loss", "reward_loss", "value_loss", "total_loss", "pi_loss"):
+            assert m_f[key].item() == pytest.approx(m_p[key].item(), rel=1e-4, abs=1e-5), (i, key)
+        torch.manual_seed(20 + i)
+        a_p = plain.act(obs, t0=i == 0)
+        torch.manual_seed(20 + i)
+        a_f = fused.act(obs, t0=i == 0)
+        assert torch.allclose(a_f, a_p, atol=1e-4) and torch.allclose(fused.plan_mean, plain.plan_mean, atol=1e-4)
+    for pp, pf in zip(plain.model.parameters(), fused.model.parameters(), strict=True):
+        assert torch.allclose(pp, pf, atol=1e-5)
+
+
+def test_fused_agent_with_dropout_trains():
+    """With the paper's Q dropout (0.01) the update runs through the kernels' dropout and changes every component."""
+    _, fused = agent_pair()
+    assert fused.cfg.dropout > 0
+    before = {k: v.clone() for k, v in fused.model.state_dict().items()}
+    metrics = fused.update(batch())
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+    after = fused.model.state_dict()
+    for name in ("Qs.layers.0.weight", "Qs.layers.0.ln.weight", "dynamics.0.ln.bias", "pi_net.0.weight"):
+        assert not torch.equal(before[name], after[name]), name
+
+
+def test_fused_compiled_bf16_no_graph_breaks():
+    """The CPU default (compile, bf16, fused kernels): close to float32 eager, no graph breaks, no recompiles."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    plain, fused = agent_pair(dropout=0, compile="true", dtype="bfloat16")
+    ref, _ = agent_pair(dropout=0)
+    ref.load_state_dict(plain.state_dict())
+    b, obs = batch(), torch.randn(1, 5)
+    for i in range(2):
+        torch.manual_seed(10 + i)
+        m_r = ref.update(b)
+        torch.manual_seed(10 + i)
+        m_f = fused.update(b)
+        for key in ("consistency_loss", "reward_loss", "value_loss", "total_loss"):
+            assert m_f[key].item() == pytest.approx(m_r[key].item(), rel=3e-2, abs=1e-3), (i, key)
+        assert fused.act(obs, t0=i == 0).abs().max() <= 1
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    assert counters["stats"]["unique_graphs"] <= 3, dict(counters["stats"])
