@@ -20,9 +20,11 @@ pytestmark = pytest.mark.skipif(not kernels.available(), reason="the C++ kernels
 SPEC = EnvSpec(task="cartpole-swingup", domain="dmcontrol", obs_shape=(5,), action_dim=1, episode_length=500)
 
 
-def reference(x, w, b, mask=None, p=0.0):
-    """mish(layer_norm(x * mask / (1 - p)) * w + b) per group, float32 math: x (G, R, D), w/b (G, D)."""
+def reference(x, w, b, mask=None, p=0.0, xb=None):
+    """mish(layer_norm((x + xb) * mask / (1 - p)) * w + b) per group, float32 math: x (G, R, D), w/b/xb (G, D)."""
     x = x.float()
+    if xb is not None:
+        x = x + xb.unsqueeze(1)
     if mask is not None:
         x = x * mask / (1 - p)
     return F.mish(F.layer_norm(x, (x.shape[-1],)) * w.unsqueeze(1) + b.unsqueeze(1))
@@ -55,42 +57,45 @@ def rel_err(a, b):
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 5e-6), (torch.bfloat16, 2e-2)])
 @pytest.mark.parametrize("G,R,D,groups_first", [(1, 37, 384, True), (3, 20, 100, True), (2, 11, 48, False)])
-def test_forward_backward_match_torch(dtype, tol, G, R, D, groups_first):
+@pytest.mark.parametrize("with_x_bias", [False, True])
+def test_forward_backward_match_torch(dtype, tol, G, R, D, groups_first, with_x_bias):
     torch.manual_seed(0)
     shape = (G, R, D) if groups_first else (R, G, D)
     x = (torch.randn(shape) * 3 + 1).to(dtype).requires_grad_()
-    w, b = torch.randn(G, D).requires_grad_(), torch.randn(G, D).requires_grad_()
-    view = lambda t: t if groups_first else t.transpose(0, 1)  # the kernel's (G, R, D) view of the input
-    y = kernels.ln_mish(view(x), w, b)
+    w, b, xb = (torch.randn(G, D).requires_grad_() for _ in range(3))
+    view = lambda t: t if groups_first else t.transpose(0, 1)  # the kernel's (G, R, D) view (strided rows)
+    y = kernels.ln_mish(view(x), w, b, x_bias=xb if with_x_bias else None)
     assert y.dtype == dtype and y.shape == (G, R, D)
-    x2, w2, b2 = (t.detach().float().clone().requires_grad_() for t in (x, w, b))
-    y2 = reference(view(x2), w2, b2)
+    x2, w2, b2, xb2 = (t.detach().float().clone().requires_grad_() for t in (x, w, b, xb))
+    y2 = reference(view(x2), w2, b2, xb=xb2 if with_x_bias else None)
     assert rel_err(y, y2) < tol
     gy = torch.randn(G, R, D)
     (y.float() * gy).sum().backward()
     (y2 * gy.to(dtype).float()).sum().backward()
-    for got, want in ((x.grad, x2.grad), (w.grad, w2.grad), (b.grad, b2.grad)):
+    pairs = [(x.grad, x2.grad), (w.grad, w2.grad), (b.grad, b2.grad)] + ([(xb.grad, xb2.grad)] if with_x_bias else [])
+    for got, want in pairs:
         assert rel_err(got, want) < 2 * tol
+    assert with_x_bias or xb.grad is None
 
 
 def test_dropout_mask_is_the_documented_hash():
     torch.manual_seed(0)
     G, R, D, p, seed = 2, 50, 96, 0.1, -1234567890123
     x = torch.randn(G, R, D, requires_grad=True)
-    w, b = torch.randn(G, D, requires_grad=True), torch.randn(G, D, requires_grad=True)
+    w, b, xb = (torch.randn(G, D, requires_grad=True) for _ in range(3))
     seed_t = torch.tensor([seed])
-    y = torch.ops.tdmpc2.ln_mish(x, w, b, True, p, seed_t)
+    y = torch.ops.tdmpc2.ln_mish(x, xb, w, b, p, seed_t)
     mask = hash_mask((G, R, D), seed, p)
     assert abs(1 - mask.mean().item() - p) < 0.02  # Bernoulli(1 - p) keep rate
-    x2, w2, b2 = (t.detach().clone().requires_grad_() for t in (x, w, b))
-    y2 = reference(x2, w2, b2, mask, p)
+    x2, w2, b2, xb2 = (t.detach().clone().requires_grad_() for t in (x, w, b, xb))
+    y2 = reference(x2, w2, b2, mask, p, xb=xb2)
     assert rel_err(y, y2) < 5e-6
     gy = torch.randn_like(y)
-    gx, gw, gb = torch.ops.tdmpc2.ln_mish_backward(gy, x, w, b, True, p, seed_t)
+    gx, gw, gb, gxb = torch.ops.tdmpc2.ln_mish_backward(gy, x, xb, w, b, p, seed_t)
     (y2 * gy).sum().backward()
-    for got, want in ((gx, x2.grad), (gw, w2.grad), (gb, b2.grad)):
+    for got, want in ((gx, x2.grad), (gw, w2.grad), (gb, b2.grad), (gxb, xb2.grad)):
         assert rel_err(got, want) < 1e-5
-    assert torch.equal(gx == 0, mask == 0) or (gx[mask == 0] == 0).all()  # dropped elements get no gradient
+    assert (gx[mask == 0] == 0).all()  # dropped elements get no gradient
     # a new seed per call (drawn from torch's generator): different masks, reproducible under manual_seed
     torch.manual_seed(5)
     a = kernels.ln_mish(x, w, b, dropout=0.5)

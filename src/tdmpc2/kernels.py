@@ -80,22 +80,23 @@ def _build() -> Path:
 
 def _register_python_parts() -> None:
     @torch.library.register_fake("tdmpc2::ln_mish")
-    def _ln_mish_fake(x, weight, bias, groups_first, p, seed):
-        return torch.empty_like(x)
+    def _ln_mish_fake(x, x_bias, weight, bias, p, seed):
+        return x.new_empty(x.shape)
 
     @torch.library.register_fake("tdmpc2::ln_mish_backward")
-    def _ln_mish_backward_fake(grad, x, weight, bias, groups_first, p, seed):
-        return torch.empty_like(x), torch.empty_like(weight), torch.empty_like(bias)
+    def _ln_mish_backward_fake(grad, x, x_bias, weight, bias, p, seed):
+        gxb = weight.new_empty(weight.shape) if x_bias is not None else weight.new_empty(0)
+        return x.new_empty(x.shape), weight.new_empty(weight.shape), bias.new_empty(bias.shape), gxb
 
     def setup_context(ctx, inputs, output):
-        x, weight, bias, groups_first, p, seed = inputs
-        ctx.save_for_backward(x, weight, bias, seed)
-        ctx.groups_first, ctx.p = groups_first, p
+        x, x_bias, weight, bias, p, seed = inputs
+        ctx.save_for_backward(x, x_bias, weight, bias, seed)
+        ctx.p = p
 
     def backward(ctx, grad):
-        x, weight, bias, seed = ctx.saved_tensors
-        gx, gw, gb = torch.ops.tdmpc2.ln_mish_backward(grad, x, weight, bias, ctx.groups_first, ctx.p, seed)
-        return gx, gw, gb, None, None, None
+        x, x_bias, weight, bias, seed = ctx.saved_tensors
+        gx, gw, gb, gxb = torch.ops.tdmpc2.ln_mish_backward(grad, x, x_bias, weight, bias, ctx.p, seed)
+        return gx, (gxb if x_bias is not None else None), gw, gb, None, None
 
     torch.library.register_autograd("tdmpc2::ln_mish", backward, setup_context=setup_context)
 
@@ -114,30 +115,37 @@ def available() -> bool:
         return bool(_state["ok"])
 
 
-def ln_mish(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
-    """mish(layer_norm(dropout(x)) * weight + bias) with one LayerNorm affine per group.
+def ln_mish(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, dropout: float = 0.0,
+    x_bias: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """mish(layer_norm(dropout(x + x_bias)) * weight + bias) with one LayerNorm affine per group.
 
     Args:
         x: (G, R, D) pre-activations (G groups, e.g. ensemble members, or G = 1), float32 or bfloat16.
         weight, bias: (G, D) LayerNorm affine parameters (float32).
+        x_bias: optional (G, D) bias of the preceding Linear, added in float32 inside the kernel (so the matmul
+            can run without a bias).
         dropout: drop probability (0: none). The mask is i.i.d. Bernoulli(1 - p) from a hash of the element index
             and a seed drawn from torch's generator (so ``torch.manual_seed`` makes it reproducible), not the
             masks ``F.dropout`` would draw.
     Returns:
-        (G, R, D) in x's dtype. A transposed view of a contiguous (R, G, D) tensor (the shared-input Q layer) is
-        used in place without a copy.
+        (G, R, D) contiguous, in x's dtype. Inputs need contiguous rows only (e.g. the transposed output of the
+        shared-input Q layer is read in place).
     """
     weight, bias = weight.float().contiguous(), bias.float().contiguous()
+    if x_bias is not None:
+        x_bias = x_bias.float().contiguous()
     seed = torch.randint(-(2**63), 2**63 - 1, (1,), dtype=torch.int64) if dropout > 0 else None
-    if x.is_contiguous():
-        return torch.ops.tdmpc2.ln_mish(x, weight, bias, True, dropout, seed)
-    xt = x.transpose(0, 1)
-    if xt.is_contiguous():
-        return torch.ops.tdmpc2.ln_mish(xt, weight, bias, False, dropout, seed).transpose(0, 1)
-    return torch.ops.tdmpc2.ln_mish(x.contiguous(), weight, bias, True, dropout, seed)
+    if x.stride(-1) != 1:
+        x = x.contiguous()
+    return torch.ops.tdmpc2.ln_mish(x, x_bias, weight, bias, dropout, seed)
 
 
-def ln_mish_reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """The plain torch composition that :func:`ln_mish` fuses (float32 math, output in x's dtype)."""
-    y = F.layer_norm(x.float(), (x.shape[-1],)) * weight.float().unsqueeze(1) + bias.float().unsqueeze(1)
+def ln_mish_reference(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, x_bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The plain torch composition that :func:`ln_mish` fuses (no dropout; float32 math, output in x's dtype)."""
+    h = x.float() if x_bias is None else x.float() + x_bias.float().unsqueeze(1)
+    y = F.layer_norm(h, (x.shape[-1],)) * weight.float().unsqueeze(1) + bias.float().unsqueeze(1)
     return F.mish(y).to(x.dtype)

@@ -74,13 +74,16 @@ class NormedLinear(nn.Linear):
         self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = super().forward(x)
         if isinstance(self.act, Mish) and use_fused_kernel(x, self.fused):
+            # The Linear's bias is added inside the kernel: a plain matmul, no separate bias pass.
+            h = F.linear(x, self.weight)
             p = self.dropout.p if self.dropout is not None and self.training else 0.0
             y = kernels.ln_mish(
-                x.reshape(1, -1, x.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), dropout=p
+                h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), dropout=p,
+                x_bias=self.bias.view(1, -1),
             )
-            return y.view(x.shape)
+            return y.view(h.shape)
+        x = super().forward(x)
         if self.dropout is not None:
             x = self.dropout(x)
         return self.act(self.ln(x))
@@ -163,16 +166,20 @@ class EnsembleLinear(nn.Module):
             if g is not None:
                 g, beta = g.detach(), beta.detach()
         num = w.shape[0]
+        # With the fused kernel the bias is added inside it (plain matmuls here).
+        in_kernel = g is not None and use_fused_kernel(x, self.fused)
         if shared_input:
             # One (N, in) @ (in, num*out) matmul instead of num small ones.
-            y = F.linear(x, w.reshape(-1, self.in_features), b.reshape(-1))
+            y = F.linear(x, w.reshape(-1, self.in_features), None if in_kernel else b.reshape(-1))
             y = y.view(x.shape[0], num, self.out_features).transpose(0, 1)
+        elif in_kernel:
+            y = torch.bmm(x, w.transpose(1, 2))
         else:
             y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
         if g is None:
             return y
-        if use_fused_kernel(y, self.fused):
-            return kernels.ln_mish(y, g, beta, dropout=self.dropout if self.training else 0.0)
+        if in_kernel:
+            return kernels.ln_mish(y, g, beta, dropout=self.dropout if self.training else 0.0, x_bias=b)
         if self.dropout > 0:
             y = F.dropout(y, self.dropout, self.training)
         y = F.layer_norm(y, (self.out_features,)) * g.unsqueeze(1) + beta.unsqueeze(1)

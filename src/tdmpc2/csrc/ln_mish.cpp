@@ -5,11 +5,13 @@
 // about 1.1 ns per element on a 2-core AVX-512 CPU; these kernels do one row at a time while the row sits in L1
 // (about 0.3 ns per element), which is most of the remaining time of a planning call (BENCHMARKS.md).
 //
-// x: contiguous (G, R, D) when groups_first, else (R, G, D), float32 or bfloat16; weight, bias: (G, D) float32 (one
-// LayerNorm affine per group: G = 1 for a plain layer, G = ensemble members for the fused Q-functions). Statistics and Mish are computed in float32; the
+// x: (G, R, D) float32 or bfloat16 with contiguous rows (stride 1 in D, any strides in G and R, so the transposed
+// output of the shared-input Q layer needs no copy); weight, bias: (G, D) float32 (one LayerNorm affine per group:
+// G = 1 for a plain layer, G = ensemble members for the fused Q-functions). Outputs are contiguous. Statistics and Mish are computed in float32; the
 // output has x's dtype. eps = 1e-5 (torch.nn.LayerNorm's default).
 //
-// Optional dropout before the LayerNorm (the first Q layer, spec §2.1): element c of x is kept with probability 1 - p
+// Optional: x_bias (G, D), the preceding Linear's bias, added here (so the matmul runs without its bias epilogue and
+// no separate pass adds it), and dropout before the LayerNorm (the first Q layer, spec §2.1): element c of x is kept with probability 1 - p
 // and scaled by 1 / (1 - p); the mask is a counter-based hash of (c, seed), so the backward regenerates it instead of
 // storing it, and no mask tensor is drawn at all (torch's CPU generator costs ~4.6 ns per element, which was about a
 // sixth of a model_size=1 update). The seed is a 64-bit integer tensor drawn from torch's generator per call.
@@ -172,14 +174,22 @@ inline void row_stats(const T* x, int64_t D, float& mean, float& rstd) {
   rstd = 1.0f / std::sqrt(std::max(ss * inv_d - m * m, 0.0f) + kEps);
 }
 
-// x * mask * scale of row i (flat indices i * D ..) into a float32 buffer.
+// The LayerNorm input of a row, (x + x_bias) * mask * scale (either part optional), into a float32 buffer. Flat
+// indices c0 .. c0 + D - 1 of the logical (G, R, D) layout key the mask.
 template <typename T>
-inline void drop_row(const Dropout& d, const T* xr, uint64_t c0, int64_t D, float* out) {
+inline void stage_row(const Dropout& d, const T* xr, const float* xb, uint64_t c0, int64_t D, float* out) {
   int64_t j = 0;
 #if defined(__AVX512F__) && defined(__AVX512BW__)
-  for (; j + W <= D; j += W) store_v(out + j, drop_v(d, c0 + j, load_v(xr + j)));
+  for (; j + W <= D; j += W) {
+    __m512 v = load_v(xr + j);
+    if (xb != nullptr) v = _mm512_add_ps(v, _mm512_loadu_ps(xb + j));
+    store_v(out + j, d.on ? drop_v(d, c0 + j, v) : v);
+  }
 #endif
-  for (; j < D; ++j) out[j] = drop_s(d, c0 + j, to_f(xr[j]));
+  for (; j < D; ++j) {
+    const float v = to_f(xr[j]) + (xb != nullptr ? xb[j] : 0.0f);
+    out[j] = d.on ? drop_s(d, c0 + j, v) : v;
+  }
 }
 
 // One row of the forward: yr = mish(layer_norm(xr) * wg + bg).
@@ -258,119 +268,147 @@ inline void backward_row(const TI* xr, const TG* gr, const float* wg, const floa
 }
 
 template <typename T>
-void forward_impl(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b, bool groups_first,
+void forward_impl(const at::Tensor& x, const float* xbp, const at::Tensor& w, const at::Tensor& b,
                   const Dropout& drop, at::Tensor& y) {
-  const int64_t D = x.size(2), G = w.size(0), R = x.size(0) * x.size(1) / G;
+  const int64_t G = x.size(0), R = x.size(1), D = x.size(2), sg = x.stride(0), sr = x.stride(1);
   const T* xp = x.const_data_ptr<T>();
   T* yp = y.mutable_data_ptr<T>();
   const float* wp = w.const_data_ptr<float>();
   const float* bp = b.const_data_ptr<float>();
+  const bool stage = drop.on || xbp != nullptr;
   at::parallel_for(0, G * R, std::max<int64_t>(1, 8192 / D), [&](int64_t begin, int64_t end) {
-    std::vector<float> buf(drop.on ? D : 0);
+    std::vector<float> buf(stage ? D : 0);
     for (int64_t i = begin; i < end; ++i) {
-      const int64_t grp = groups_first ? i / R : i % G;
-      if (drop.on) {
-        drop_row(drop, xp + i * D, static_cast<uint64_t>(i * D), D, buf.data());
-        forward_row(buf.data(), yp + i * D, wp + grp * D, bp + grp * D, D);
+      const int64_t grp = i / R;
+      const T* xr = xp + grp * sg + (i % R) * sr;
+      if (stage) {
+        stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, static_cast<uint64_t>(i * D), D, buf.data());
+        forward_row(static_cast<const float*>(buf.data()), yp + i * D, wp + grp * D, bp + grp * D, D);
       } else {
-        forward_row(xp + i * D, yp + i * D, wp + grp * D, bp + grp * D, D);
+        forward_row(xr, yp + i * D, wp + grp * D, bp + grp * D, D);
       }
     }
   });
 }
 
+// Partial sums (per thread) of dweight, dbias and, with an x_bias, of dx_bias: gw/gb/gxb_part (threads, G, D).
 template <typename T>
-void backward_impl(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& w, const at::Tensor& b,
-                   bool groups_first, const Dropout& drop, at::Tensor& gx, at::Tensor& gw_part,
-                   at::Tensor& gb_part) {
-  const int64_t D = x.size(2), G = w.size(0), R = x.size(0) * x.size(1) / G;
+void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, const at::Tensor& w,
+                   const at::Tensor& b, const Dropout& drop, at::Tensor& gx, at::Tensor& gw_part,
+                   at::Tensor& gb_part, float* gxbp) {
+  const int64_t G = x.size(0), R = x.size(1), D = x.size(2), sg = x.stride(0), sr = x.stride(1);
+  const int64_t gsg = gy.stride(0), gsr = gy.stride(1);
   const T* gyp = gy.const_data_ptr<T>();
   const T* xp = x.const_data_ptr<T>();
   T* gxp = gx.mutable_data_ptr<T>();
   const float* wp = w.const_data_ptr<float>();
   const float* bp = b.const_data_ptr<float>();
-  float* gwp = gw_part.mutable_data_ptr<float>();  // (threads, G, D), zero-initialised
+  float* gwp = gw_part.mutable_data_ptr<float>();  // zero-initialised
   float* gbp = gb_part.mutable_data_ptr<float>();
+  const bool stage = drop.on || xbp != nullptr;
   at::parallel_for(0, G * R, std::max<int64_t>(1, 8192 / D), [&](int64_t begin, int64_t end) {
     const int64_t tid = at::get_thread_num();
-    std::vector<float> buf((drop.on ? 3 : 2) * D);
+    std::vector<float> buf((stage ? 3 : 2) * D);
     float* xh = buf.data();  // xhat of the row
-    float* dxh = xh + D;     // dxhat, then the gradient of the LayerNorm input
-    float* xd = dxh + D;     // the dropped-out input row (dropout only)
+    float* dxh = xh + D;     // dxhat, then the gradient of the LayerNorm input, then of x
+    float* xs = dxh + D;     // the staged LayerNorm input
     for (int64_t i = begin; i < end; ++i) {
-      const int64_t grp = groups_first ? i / R : i % G;
+      const int64_t grp = i / R, r = i % R;
       const float* wg = wp + grp * D;
       const float* bg = bp + grp * D;
       float* gwg = gwp + (tid * G + grp) * D;
       float* gbg = gbp + (tid * G + grp) * D;
+      const T* xr = xp + grp * sg + r * sr;
+      const T* gr = gyp + grp * gsg + r * gsr;
       const uint64_t c0 = static_cast<uint64_t>(i * D);
-      if (drop.on) {
-        drop_row(drop, xp + i * D, c0, D, xd);
-        backward_row(static_cast<const float*>(xd), gyp + i * D, wg, bg, gwg, gbg, xh, dxh, D);
-        drop_row(drop, static_cast<const float*>(dxh), c0, D, dxh);  // the same mask and scale
+      if (stage) {
+        stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, c0, D, xs);
+        backward_row(static_cast<const float*>(xs), gr, wg, bg, gwg, gbg, xh, dxh, D);
+        if (drop.on) stage_row(drop, static_cast<const float*>(dxh), nullptr, c0, D, dxh);  // same mask, scale
       } else {
-        backward_row(xp + i * D, gyp + i * D, wg, bg, gwg, gbg, xh, dxh, D);
+        backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
       }
       T* gxr = gxp + i * D;
+      float* gxbg = gxbp != nullptr ? gxbp + (tid * G + grp) * D : nullptr;
       int64_t j = 0;
 #if defined(__AVX512F__) && defined(__AVX512BW__)
-      for (; j + W <= D; j += W) store_v(gxr + j, load_v(dxh + j));
+      for (; j + W <= D; j += W) {
+        const __m512 v = load_v(dxh + j);
+        store_v(gxr + j, v);
+        if (gxbg != nullptr) store_v(gxbg + j, _mm512_add_ps(load_v(gxbg + j), v));
+      }
 #endif
-      for (; j < D; ++j) gxr[j] = from_f<T>(dxh[j]);
+      for (; j < D; ++j) {
+        gxr[j] = from_f<T>(dxh[j]);
+        if (gxbg != nullptr) gxbg[j] += dxh[j];
+      }
     }
   });
 }
 
-void check_inputs(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b, bool groups_first) {
+void check_inputs(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b) {
   TORCH_CHECK(x.device().is_cpu(), "tdmpc2::ln_mish is a CPU kernel");
-  TORCH_CHECK(x.dim() == 3 && x.is_contiguous(), "tdmpc2::ln_mish expects a contiguous (G, R, D) input");
+  TORCH_CHECK(x.dim() == 3 && (x.stride(2) == 1 || x.size(2) == 1), "tdmpc2::ln_mish expects (G, R, D) with contiguous rows");
   TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kBFloat16,
               "tdmpc2::ln_mish supports float32 and bfloat16 inputs");
   TORCH_CHECK(w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat, "LayerNorm weight/bias must be float32");
   TORCH_CHECK(w.is_contiguous() && b.is_contiguous() && w.dim() == 2 && b.sizes() == w.sizes() &&
-                  w.size(0) == x.size(groups_first ? 0 : 1) && w.size(1) == x.size(2),
+                  w.size(0) == x.size(0) && w.size(1) == x.size(2),
               "LayerNorm weight/bias must be contiguous (G, D) matching the input");
 }
 
-at::Tensor ln_mish(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, bool groups_first,
-                   double p, const c10::optional<at::Tensor>& seed) {
-  check_inputs(x, weight, bias, groups_first);
+const float* check_x_bias(const c10::optional<at::Tensor>& xb, const at::Tensor& w) {
+  if (!xb.has_value()) return nullptr;
+  TORCH_CHECK(xb->scalar_type() == at::kFloat && xb->is_contiguous() && xb->sizes() == w.sizes(),
+              "x_bias must be a contiguous float32 (G, D) tensor");
+  return xb->const_data_ptr<float>();
+}
+
+at::Tensor ln_mish(const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+                   const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias);
+  const float* xbp = check_x_bias(x_bias, weight);
   const Dropout drop = make_dropout(p, seed);
-  at::Tensor y = at::empty_like(x);
+  at::Tensor y = at::empty(x.sizes(), x.options());
   if (x.scalar_type() == at::kFloat) {
-    forward_impl<float>(x, weight, bias, groups_first, drop, y);
+    forward_impl<float>(x, xbp, weight, bias, drop, y);
   } else {
-    forward_impl<at::BFloat16>(x, weight, bias, groups_first, drop, y);
+    forward_impl<at::BFloat16>(x, xbp, weight, bias, drop, y);
   }
   return y;
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(const at::Tensor& grad, const at::Tensor& x,
-                                                                const at::Tensor& weight, const at::Tensor& bias,
-                                                                bool groups_first, double p,
-                                                                const c10::optional<at::Tensor>& seed) {
-  check_inputs(x, weight, bias, groups_first);
+// Returns dx, dweight, dbias and dx_bias (an empty tensor without x_bias).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(
+    const at::Tensor& grad, const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+    const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias);
+  const float* xbp = check_x_bias(x_bias, weight);
   const Dropout drop = make_dropout(p, seed);
-  at::Tensor gy = grad.to(x.scalar_type()).contiguous();
+  at::Tensor gy = grad.to(x.scalar_type());
+  if (gy.size(2) > 1 && gy.stride(2) != 1) gy = gy.contiguous();
   TORCH_CHECK(gy.sizes() == x.sizes(), "gradient and input shapes differ");
-  at::Tensor gx = at::empty_like(x);
+  at::Tensor gx = at::empty(x.sizes(), x.options());
   const int64_t T = at::get_num_threads();
   at::Tensor gw = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
   at::Tensor gb = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
+  at::Tensor gxb = xbp != nullptr ? at::zeros({T, weight.size(0), weight.size(1)}, weight.options())
+                                  : at::empty({0}, weight.options());
+  float* gxbp = xbp != nullptr ? gxb.mutable_data_ptr<float>() : nullptr;
   if (x.scalar_type() == at::kFloat) {
-    backward_impl<float>(gy, x, weight, bias, groups_first, drop, gx, gw, gb);
+    backward_impl<float>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp);
   } else {
-    backward_impl<at::BFloat16>(gy, x, weight, bias, groups_first, drop, gx, gw, gb);
+    backward_impl<at::BFloat16>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp);
   }
-  return {gx, gw.sum(0), gb.sum(0)};
+  return {gx, gw.sum(0), gb.sum(0), xbp != nullptr ? gxb.sum(0) : gxb};
 }
 
 }  // namespace
 
 TORCH_LIBRARY(tdmpc2, m) {
-  m.def("ln_mish(Tensor x, Tensor weight, Tensor bias, bool groups_first, float p, Tensor? seed) -> Tensor");
-  m.def("ln_mish_backward(Tensor grad, Tensor x, Tensor weight, Tensor bias, bool groups_first, float p, "
-        "Tensor? seed) -> (Tensor, Tensor, Tensor)");
+  m.def("ln_mish(Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, Tensor? seed) -> Tensor");
+  m.def("ln_mish_backward(Tensor grad, Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, "
+        "Tensor? seed) -> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(tdmpc2, CPU, m) {
