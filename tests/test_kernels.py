@@ -173,3 +173,22 @@ def test_fused_compiled_bf16_no_graph_breaks():
         assert fused.act(obs, t0=i == 0).abs().max() <= 1
     assert not counters["graph_break"], dict(counters["graph_break"])
     assert counters["stats"]["unique_graphs"] <= 3, dict(counters["stats"])
+
+
+@pytest.mark.parametrize("multitask", [False, True])
+def test_fused_next_and_reward_equals_the_two_mlps(multitask):
+    """Planning's two-member (dynamics, reward) ensemble computes the same as the two MLPs on their own."""
+    from tdmpc2.world_model import WorldModel
+
+    cfg = parse_overrides(tiny_overrides(**({"task": "mt30", "task_dim": 8} if multitask else {})))
+    torch.manual_seed(0)
+    model = WorldModel(cfg, (5,), 2, action_dims=[1, 2] if multitask else None).eval()
+    torch.nn.init.normal_(model.reward[-1].weight, std=0.05)
+    z, a = torch.randn(3, 7, cfg.latent_dim), torch.rand(3, 7, 2) * 2 - 1
+    task = torch.tensor([0, 1, 1]).view(3, 1) if multitask else None
+    with torch.no_grad():
+        want = model.next(z, a, task), model.reward_value(z, a, task)
+        model.set_fused_kernels(True)
+        got = model.next_and_reward(z, a, task)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape and torch.allclose(g, w, atol=1e-5)

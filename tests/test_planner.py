@@ -22,6 +22,9 @@ class QuadraticModel:
     def next(self, z, a, task=None):
         return z
 
+    def next_and_reward(self, z, a, task=None):
+        return self.next(z, a, task), self.reward_value(z, a, task)
+
     def pi(self, z, task=None):
         a = torch.zeros(*z.shape[:-1], self.target.shape[-1])  # a poor prior: the planner must improve on it
         return a, {"mean": a}

@@ -47,8 +47,7 @@ class MPPI:
         disc: torch.Tensor | float = 1.0
         alive = torch.ones_like(G)
         for t in range(self.horizon):
-            r = model.reward_value(z, actions[t], task)
-            z = model.next(z, actions[t], task)
+            z, r = model.next_and_reward(z, actions[t], task)
             G = G + disc * alive * r
             disc = disc * discount
             if model.episodic:

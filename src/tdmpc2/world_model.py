@@ -11,11 +11,13 @@ import copy
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from . import kernels
 from . import math as tmath
 from .config import Config
-from .nn import Ensemble, SimNorm, conv_encoder, count_parameters, mlp, weight_init
+from .nn import Ensemble, SimNorm, conv_encoder, count_parameters, mlp, use_fused_kernel, weight_init
 
 
 class WorldModel(nn.Module):
@@ -220,3 +222,31 @@ class WorldModel(nn.Module):
     def reward_value(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         """Decoded reward prediction (..., 1)."""
         return tmath.two_hot_inv(self.reward_logits(z, a, task), self.bins)
+
+    def next_and_reward(
+        self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(next(z, a), reward_value(z, a))``: z (..., L), a (..., A) -> (..., L), (..., 1).
+
+        With the fused CPU kernels the two MLPs, which read the same input in planning, run as a two-member
+        ensemble: one matmul of twice the width for their first layers and one batched matmul for their second,
+        which on this CPU cost about as much as one of the two (BENCHMARKS.md). Same function, other rounding."""
+        x = torch.cat([self._with_task(z, task), a], dim=-1)
+        d1, r1 = self.dynamics[0], self.reward[0]
+        if not (use_fused_kernel(x, d1.fused) and d1.dropout is None and r1.dropout is None):
+            return self.dynamics(x), tmath.two_hot_inv(self.reward(x), self.bins)
+        lead, h = x.shape[:-1], d1.out_features
+        x2 = x.reshape(-1, x.shape[-1])
+        y = F.linear(x2, torch.cat([d1.weight, r1.weight]))  # (N, 2h)
+        y = y.view(-1, 2, h).transpose(0, 1)  # (2, N, h), rows read in place by the kernel
+        stack = lambda f: torch.stack([f(d1), f(r1)])
+        y = kernels.ln_mish(y, stack(lambda m: m.ln.weight), stack(lambda m: m.ln.bias), x_bias=stack(lambda m: m.bias))
+        d2, r2 = self.dynamics[1], self.reward[1]
+        y = torch.bmm(y, torch.stack([d2.weight, r2.weight]).transpose(1, 2))
+        y = kernels.ln_mish(
+            y, torch.stack([d2.ln.weight, r2.ln.weight]), torch.stack([d2.ln.bias, r2.ln.bias]),
+            x_bias=torch.stack([d2.bias, r2.bias]),
+        )
+        z_next = self.dynamics[2](y[0])
+        reward = tmath.two_hot_inv(self.reward[2](y[1]), self.bins)
+        return z_next.view(*lead, -1), reward.view(*lead, 1)

@@ -104,6 +104,11 @@ inline __m512 exp_v(__m512 x) {
   p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
   return _mm512_scalef_ps(p, k);
 }
+// 1 / x from the 14-bit estimate and one Newton step (~1 ulp away from a division, at a fraction of its cost).
+inline __m512 rcp_v(__m512 x) {
+  const __m512 r = _mm512_rcp14_ps(x);
+  return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.0f)));
+}
 inline __m512 load_v(const float* p) { return _mm512_loadu_ps(p); }
 inline __m512 load_v(const at::BFloat16* p) {
   const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p));
@@ -205,7 +210,7 @@ inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, 
     const __m512 v = _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j));
     const __m512 e = exp_v(v);
     const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-    store_v(yr + j, _mm512_mul_ps(v, _mm512_div_ps(n, _mm512_add_ps(n, two))));
+    store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), rcp_v(_mm512_add_ps(n, two))));
   }
 #endif
   for (; j < D; ++j) yr[j] = from_f<TO>(mish_s((to_f(xr[j]) - mean) * rstd * wg[j] + bg[j]));
@@ -229,7 +234,7 @@ inline void backward_row(const TI* xr, const TG* gr, const float* wg, const floa
     const __m512 v = _mm512_fmadd_ps(xhat, wv, load_v(bg + j));
     const __m512 e = exp_v(v);
     const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-    const __m512 q = _mm512_div_ps(one, _mm512_add_ps(n, two));
+    const __m512 q = rcp_v(_mm512_add_ps(n, two));
     const __m512 t = _mm512_mul_ps(_mm512_mul_ps(four, v), _mm512_mul_ps(e, _mm512_add_ps(e, one)));
     const __m512 dm = _mm512_fmadd_ps(t, _mm512_mul_ps(q, q), _mm512_mul_ps(n, q));
     const __m512 dv = _mm512_mul_ps(load_v(gr + j), dm);
