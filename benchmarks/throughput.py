@@ -36,7 +36,8 @@ def main() -> None:
             r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
             loop = f"{r['loop_agent_steps_per_s']:.2f}" if r.get("loop_agent_steps_per_s") else "-"
             peak = r["matmul_peak_gflops"][r["dtype"]]
-            label = f"{setting or 'default'} ({'compile' if r['compile'] else 'eager'} {r['dtype']})"
+            fused = ", fused kernels" if r.get("fused_kernels") else ""
+            label = f"{setting or 'default'} ({'compile' if r['compile'] else 'eager'} {r['dtype']}{fused})"
             print(f"| {size} | {label} | {r['plan_ms']:.0f} | {r['update_ms']:.0f} | "
                   f"{r['plan_gflop']:.1f} | {r['update_gflop']:.1f} | {r['plan_gflops_per_s']:.0f} "
                   f"({100 * r['plan_gflops_per_s'] / peak:.0f}%) | {r['update_gflops_per_s']:.0f} | "

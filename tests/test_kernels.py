@@ -192,3 +192,27 @@ def test_fused_next_and_reward_equals_the_two_mlps(multitask):
         got = model.next_and_reward(z, a, task)
     for g, w in zip(got, want, strict=True):
         assert g.shape == w.shape and torch.allclose(g, w, atol=1e-5)
+
+
+def test_without_a_compiler_the_model_falls_back_to_torch(tmp_path):
+    """No C++ compiler: one warning, fused_kernels=auto resolves to false, fused_kernels=true names the problem."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch; from tdmpc2 import kernels; from tdmpc2.agent import resolve_fast_path;"
+        "from tdmpc2.config import parse_overrides\n"
+        "assert not kernels.available()\n"
+        "cfg = resolve_fast_path(parse_overrides(['task=cartpole-swingup', 'device=cpu']))\n"
+        "assert cfg.compile and not cfg.fused_kernels\n"
+        "try:\n"
+        "    resolve_fast_path(parse_overrides(['task=cartpole-swingup', 'device=cpu', 'fused_kernels=true']))\n"
+        "except RuntimeError as e:\n"
+        "    assert 'could not be built' in str(e)\n"
+        "else:\n"
+        "    raise AssertionError('no error')\n"
+    )
+    env = {**__import__("os").environ, "CXX": "/bin/false", "TDMPC2_CACHE": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "not available" in proc.stderr

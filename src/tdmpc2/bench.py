@@ -83,6 +83,7 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         "args": " ".join(args),
         "compile": agent.cfg.compile,  # as resolved (compile/dtype "auto" depend on the device)
         "dtype": agent.cfg.dtype,
+        "fused_kernels": agent.cfg.fused_kernels,
         "plan_ms": plan_ms,
         "update_ms": update_ms,
         "plan_gflop": plan_flops / 1e9,

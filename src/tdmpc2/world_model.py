@@ -236,17 +236,15 @@ class WorldModel(nn.Module):
         if not (use_fused_kernel(x, d1.fused) and d1.dropout is None and r1.dropout is None):
             return self.dynamics(x), tmath.two_hot_inv(self.reward(x), self.bins)
         lead, h = x.shape[:-1], d1.out_features
-        x2 = x.reshape(-1, x.shape[-1])
-        y = F.linear(x2, torch.cat([d1.weight, r1.weight]))  # (N, 2h)
-        y = y.view(-1, 2, h).transpose(0, 1)  # (2, N, h), rows read in place by the kernel
-        stack = lambda f: torch.stack([f(d1), f(r1)])
-        y = kernels.ln_mish(y, stack(lambda m: m.ln.weight), stack(lambda m: m.ln.bias), x_bias=stack(lambda m: m.bias))
-        d2, r2 = self.dynamics[1], self.reward[1]
-        y = torch.bmm(y, torch.stack([d2.weight, r2.weight]).transpose(1, 2))
-        y = kernels.ln_mish(
-            y, torch.stack([d2.ln.weight, r2.ln.weight]), torch.stack([d2.ln.bias, r2.ln.bias]),
-            x_bias=torch.stack([d2.bias, r2.bias]),
-        )
+        y = F.linear(x.reshape(-1, x.shape[-1]), torch.cat([d1.weight, r1.weight]))  # (N, 2h)
+        y = y.view(-1, 2, h).transpose(0, 1)  # (2, N, h): the kernel reads the rows in place
+        for i, (d, r) in enumerate(zip(self.dynamics[:2], self.reward[:2], strict=True)):
+            if i > 0:
+                y = torch.bmm(y, torch.stack([d.weight, r.weight]).transpose(1, 2))
+            y = kernels.ln_mish(
+                y, torch.stack([d.ln.weight, r.ln.weight]), torch.stack([d.ln.bias, r.ln.bias]),
+                x_bias=torch.stack([d.bias, r.bias]),
+            )
         z_next = self.dynamics[2](y[0])
         reward = tmath.two_hot_inv(self.reward[2](y[1]), self.bins)
         return z_next.view(*lead, -1), reward.view(*lead, 1)
