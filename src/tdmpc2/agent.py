@@ -62,7 +62,8 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
     CPU: compile=true (BENCHMARKS.md: 2.5-2.75x float32 eager on plan+update at model sizes 1, 5 and 19; the same
     learning as float32 eager on cartpole-balance and cartpole-swingup, 3 seeds each), with bfloat16 autocast where
     the CPU has bf16 instructions. GPU and other devices: float32 eager, the reference's numerics, until the GPU
-    paths are measured. Explicit values win.
+    paths are measured. fused_kernels=auto: our C++ LayerNorm + Mish kernels wherever compile is on on a CPU and
+    they build (1.3x on top of compile + bf16, BENCHMARKS.md). Explicit values win.
     """
     device = device or resolve_device(cfg.device)
     on_cpu = device.type == "cpu"

@@ -16,6 +16,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -69,7 +70,9 @@ def _build() -> Path:
     with tempfile.NamedTemporaryFile(dir=out_dir, suffix=".so", delete=False) as tmp:
         tmp_path = Path(tmp.name)
     cmd = [cxx, *flags, *includes, str(_SOURCE), "-o", str(tmp_path), *libs]
-    log.info("building tdmpc2's fused CPU kernels (once per machine): %s", " ".join(cmd))
+    # Visible without logging set up (the build takes 10-30 s, once per machine and torch version).
+    print(f"tdmpc2: building the fused CPU kernels once for this machine into {out_dir} ...", file=sys.stderr)
+    log.info("%s", " ".join(cmd))
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tmp_path.unlink(missing_ok=True)

@@ -304,7 +304,8 @@ class OnlineTrainer:
         saved = ckpt.get("config") or {}
         # Not an error (the weights fit either way), but worth saying: e.g. a run started with the float32 eager
         # default of older versions resumes under compile/dtype=auto.
-        self._fast_path_changes = [f"{k}={saved[k]} -> {getattr(self.cfg, k)}" for k in ("compile", "dtype")
+        self._fast_path_changes = [f"{k}={saved[k]} -> {getattr(self.cfg, k)}"
+                                   for k in ("compile", "dtype", "fused_kernels")
                                    if k in saved and saved[k] != getattr(self.cfg, k)]
         self.agent.load_state_dict(ckpt["agent"])
         t = ckpt["trainer"]

@@ -116,6 +116,10 @@ inline __m512 load_v(const at::BFloat16* p) {
 }
 inline void store_v(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
 inline void store_v(at::BFloat16* p, __m512 v) {
+#if defined(__AVX512BF16__)
+  // One instruction (round to nearest even, as torch's conversion).
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(v)));
+#else
   // Round to nearest even (as torch's float -> bfloat16 conversion); NaN stays NaN.
   const __m512i u = _mm512_castps_si512(v);
   const __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
@@ -123,6 +127,7 @@ inline void store_v(at::BFloat16* p, __m512 v) {
   const __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
   r = _mm512_mask_mov_epi32(r, nan, _mm512_set1_epi32(0x7fc00000));
   _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), _mm512_cvtepi32_epi16(_mm512_srli_epi32(r, 16)));
+#endif
 }
 inline float hsum(__m512 v) { return _mm512_reduce_add_ps(v); }
 inline __m512i hash32_v(__m512i x) {
