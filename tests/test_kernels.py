@@ -188,8 +188,9 @@ def test_fused_next_and_reward_equals_the_two_mlps(multitask):
     task = torch.tensor([0, 1, 1]).view(3, 1) if multitask else None
     with torch.no_grad():
         want = model.next(z, a, task), model.reward_value(z, a, task)
+        assert model.paired_weights() is None  # fused kernels off
         model.set_fused_kernels(True)
-        got = model.next_and_reward(z, a, task)
+        got = model.next_and_reward(z, a, task, model.paired_weights())
     for g, w in zip(got, want, strict=True):
         assert g.shape == w.shape and torch.allclose(g, w, atol=1e-5)
 

@@ -22,7 +22,10 @@ class QuadraticModel:
     def next(self, z, a, task=None):
         return z
 
-    def next_and_reward(self, z, a, task=None):
+    def paired_weights(self):
+        return None
+
+    def next_and_reward(self, z, a, task=None, paired=None):
         return self.next(z, a, task), self.reward_value(z, a, task)
 
     def pi(self, z, task=None):

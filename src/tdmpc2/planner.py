@@ -33,13 +33,14 @@ class MPPI:
 
     def estimate_value(
         self, model: WorldModel, z: torch.Tensor, actions: torch.Tensor, task: torch.Tensor | None,
-        discount: torch.Tensor | float,
+        discount: torch.Tensor | float, paired: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Discounted H-step model return plus the terminal Q value (paper Eq. 8).
 
         Args:
             z: (N, S, L) start latents (one per sample). actions: (H, N, S, A). task: (N, 1) or None.
             discount: float, or (N, 1, 1) per-task discounts.
+            paired: ``model.paired_weights()`` (fused CPU kernels), built once per planning call.
         Returns:
             (N, S, 1) values.
         """
@@ -47,7 +48,7 @@ class MPPI:
         disc: torch.Tensor | float = 1.0
         alive = torch.ones_like(G)
         for t in range(self.horizon):
-            z, r = model.next_and_reward(z, actions[t], task)
+            z, r = model.next_and_reward(z, actions[t], task, paired)
             G = G + disc * alive * r
             disc = disc * discount
             if model.episodic:
@@ -98,6 +99,7 @@ class MPPI:
         shifted = torch.cat([prev_mean[1:], torch.zeros_like(prev_mean[:1])], dim=0)
         mean = torch.where(t0.view(1, N, 1), torch.zeros_like(shifted), shifted)
         std = torch.full((H, N, A), self.max_std, device=z.device)
+        paired = model.paired_weights()
         for _ in range(self.iterations):
             noise = torch.randn(H, N, S - P, A, device=z.device)
             actions = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
@@ -105,7 +107,7 @@ class MPPI:
                 actions = torch.cat([pi_actions.to(actions.dtype), actions], dim=2)  # (H, N, S, A)
             if mask is not None:
                 actions = actions * mask
-            value = self.estimate_value(model, zs, actions, task_b, discount).nan_to_num(0.0).squeeze(-1)
+            value = self.estimate_value(model, zs, actions, task_b, discount, paired).nan_to_num(0.0).squeeze(-1)
             elite_value, elite_idx = torch.topk(value, E, dim=1)  # (N, E)
             elite_actions = actions.gather(2, elite_idx.view(1, N, E, 1).expand(H, N, E, A))
             score = torch.exp(self.temperature * (elite_value - elite_value.max(1, keepdim=True).values))

@@ -223,28 +223,43 @@ class WorldModel(nn.Module):
         """Decoded reward prediction (..., 1)."""
         return tmath.two_hot_inv(self.reward_logits(z, a, task), self.bins)
 
+    def paired_weights(self) -> dict[str, torch.Tensor] | None:
+        """The dynamics and reward MLPs' first two layers stacked as a two-member ensemble (see
+        :meth:`next_and_reward`), or None where that path is off (no fused kernels, dropout in those layers). Built
+        once per planning call: the copies cost one pass over those weights, not one per horizon step."""
+        d1, r1 = self.dynamics[0], self.reward[0]
+        if not (use_fused_kernel(d1.weight, d1.fused) and d1.dropout is None and r1.dropout is None):
+            return None
+        d2, r2 = self.dynamics[1], self.reward[1]
+        pair = lambda a, b: torch.stack([a, b])
+        return {
+            "w1": torch.cat([d1.weight, r1.weight]),  # (2h, in): one matmul for both first layers
+            "xb1": pair(d1.bias, r1.bias),
+            "g1": pair(d1.ln.weight, r1.ln.weight),
+            "b1": pair(d1.ln.bias, r1.ln.bias),
+            "w2": pair(d2.weight, r2.weight).transpose(1, 2),  # (2, h, h) for one bmm
+            "xb2": pair(d2.bias, r2.bias),
+            "g2": pair(d2.ln.weight, r2.ln.weight),
+            "b2": pair(d2.ln.bias, r2.ln.bias),
+        }
+
     def next_and_reward(
-        self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None
+        self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None,
+        paired: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(next(z, a), reward_value(z, a))``: z (..., L), a (..., A) -> (..., L), (..., 1).
 
-        With the fused CPU kernels the two MLPs, which read the same input in planning, run as a two-member
-        ensemble: one matmul of twice the width for their first layers and one batched matmul for their second,
-        which on this CPU cost about as much as one of the two (BENCHMARKS.md). Same function, other rounding."""
+        With ``paired`` (from :meth:`paired_weights`) the two MLPs, which read the same input in planning, run as a
+        two-member ensemble through the fused kernels: one matmul of twice the width for their first layers and
+        one batched matmul for their second (BENCHMARKS.md). Same function, other rounding."""
         x = torch.cat([self._with_task(z, task), a], dim=-1)
-        d1, r1 = self.dynamics[0], self.reward[0]
-        if not (use_fused_kernel(x, d1.fused) and d1.dropout is None and r1.dropout is None):
+        if paired is None:
             return self.dynamics(x), tmath.two_hot_inv(self.reward(x), self.bins)
-        lead, h = x.shape[:-1], d1.out_features
-        y = F.linear(x.reshape(-1, x.shape[-1]), torch.cat([d1.weight, r1.weight]))  # (N, 2h)
+        lead, h = x.shape[:-1], self.dynamics[0].out_features
+        y = F.linear(x.reshape(-1, x.shape[-1]), paired["w1"])  # (N, 2h)
         y = y.view(-1, 2, h).transpose(0, 1)  # (2, N, h): the kernel reads the rows in place
-        for i, (d, r) in enumerate(zip(self.dynamics[:2], self.reward[:2], strict=True)):
-            if i > 0:
-                y = torch.bmm(y, torch.stack([d.weight, r.weight]).transpose(1, 2))
-            y = kernels.ln_mish(
-                y, torch.stack([d.ln.weight, r.ln.weight]), torch.stack([d.ln.bias, r.ln.bias]),
-                x_bias=torch.stack([d.bias, r.bias]),
-            )
+        y = kernels.ln_mish(y, paired["g1"], paired["b1"], x_bias=paired["xb1"])
+        y = kernels.ln_mish(torch.bmm(y, paired["w2"]), paired["g2"], paired["b2"], x_bias=paired["xb2"])
         z_next = self.dynamics[2](y[0])
         reward = tmath.two_hot_inv(self.reward[2](y[1]), self.bins)
         return z_next.view(*lead, -1), reward.view(*lead, 1)
