@@ -121,9 +121,11 @@ def batch(B=16):
                  terminated=torch.zeros(3, B, 1))
 
 
-def test_fused_agent_matches_plain_eager():
-    """dropout=0: the fused kernels change nothing but rounding (plan, losses, updated weights)."""
-    plain, fused = agent_pair(dropout=0)
+@pytest.mark.parametrize("episodic", ["false", "true"])
+def test_fused_agent_matches_plain_eager(episodic):
+    """dropout=0: the fused kernels change nothing but rounding (plan, losses, updated weights), also with the
+    termination head of episodic tasks."""
+    plain, fused = agent_pair(dropout=0, episodic=episodic)
     b, obs = batch(), torch.randn(1, 5)
     for i in range(2):
         torch.manual_seed(10 + i)
