@@ -121,19 +121,25 @@ def batch(B=16):
                  terminated=torch.zeros(3, B, 1))
 
 
+def assert_same_update(ref, other, b, i, keys, rel, abs_):
+    """One update of each agent from the same random state; the named metrics agree within rel/abs_."""
+    torch.manual_seed(10 + i)
+    m_ref = ref.update(b)
+    torch.manual_seed(10 + i)
+    m_other = other.update(b)
+    for key in keys:
+        assert m_other[key].item() == pytest.approx(m_ref[key].item(), rel=rel, abs=abs_), (i, key)
+
+
 @pytest.mark.parametrize("episodic", ["false", "true"])
 def test_fused_agent_matches_plain_eager(episodic):
     """dropout=0: the fused kernels change nothing but rounding (plan, losses, updated weights), also with the
     termination head of episodic tasks."""
     plain, fused = agent_pair(dropout=0, episodic=episodic)
     b, obs = batch(), torch.randn(1, 5)
+    keys = ("consistency_loss", "reward_loss", "value_loss", "total_loss", "pi_loss")
     for i in range(2):
-        torch.manual_seed(10 + i)
-        m_p = plain.update(b)
-        torch.manual_seed(10 + i)
-        m_f = fused.update(b)
-        for key in ("consistency_loss", "reward_loss", "value_loss", "total_loss", "pi_loss"):
-            assert m_f[key].item() == pytest.approx(m_p[key].item(), rel=1e-4, abs=1e-5), (i, key)
+        assert_same_update(plain, fused, b, i, keys, rel=1e-4, abs_=1e-5)
         torch.manual_seed(20 + i)
         a_p = plain.act(obs, t0=i == 0)
         torch.manual_seed(20 + i)
@@ -166,12 +172,8 @@ def test_fused_compiled_bf16_no_graph_breaks():
     ref.load_state_dict(plain.state_dict())
     b, obs = batch(), torch.randn(1, 5)
     for i in range(2):
-        torch.manual_seed(10 + i)
-        m_r = ref.update(b)
-        torch.manual_seed(10 + i)
-        m_f = fused.update(b)
-        for key in ("consistency_loss", "reward_loss", "value_loss", "total_loss"):
-            assert m_f[key].item() == pytest.approx(m_r[key].item(), rel=3e-2, abs=1e-3), (i, key)
+        assert_same_update(ref, fused, b, i, ("consistency_loss", "reward_loss", "value_loss", "total_loss"),
+                           rel=3e-2, abs_=1e-3)
         assert fused.act(obs, t0=i == 0).abs().max() <= 1
     assert not counters["graph_break"], dict(counters["graph_break"])
     assert counters["stats"]["unique_graphs"] <= 3, dict(counters["stats"])
