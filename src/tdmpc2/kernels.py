@@ -22,7 +22,6 @@ import threading
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
 
@@ -144,11 +143,3 @@ def ln_mish(
         x = x.contiguous()
     return torch.ops.tdmpc2.ln_mish(x, x_bias, weight, bias, dropout, seed)
 
-
-def ln_mish_reference(
-    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, x_bias: torch.Tensor | None = None
-) -> torch.Tensor:
-    """The plain torch composition that :func:`ln_mish` fuses (no dropout; float32 math, output in x's dtype)."""
-    h = x.float() if x_bias is None else x.float() + x_bias.float().unsqueeze(1)
-    y = F.layer_norm(h, (x.shape[-1],)) * weight.float().unsqueeze(1) + bias.float().unsqueeze(1)
-    return F.mish(y).to(x.dtype)

@@ -17,7 +17,17 @@ from torch import nn
 from . import kernels
 from . import math as tmath
 from .config import Config
-from .nn import Ensemble, SimNorm, conv_encoder, count_parameters, mlp, use_fused_kernel, weight_init
+from .nn import (
+    Ensemble,
+    EnsembleLinear,
+    NormedLinear,
+    SimNorm,
+    conv_encoder,
+    count_parameters,
+    mlp,
+    use_fused_kernel,
+    weight_init,
+)
 
 
 class WorldModel(nn.Module):
@@ -109,8 +119,8 @@ class WorldModel(nn.Module):
 
     def set_fused_kernels(self, enabled: bool) -> None:
         """Compute every LayerNorm + Mish (all hidden layers) with the fused CPU kernel (tdmpc2.kernels)."""
-        from .nn import EnsembleLinear, NormedLinear
-
+        if enabled and not kernels.available():
+            raise RuntimeError("the fused C++ kernels could not be built (see the warning above)")
         for m in self.modules():
             if isinstance(m, NormedLinear | EnsembleLinear):
                 m.fused = enabled
