@@ -1,6 +1,7 @@
-"""Hand-written CPU kernels (``fused_kernels=true``): LayerNorm + affine + Mish in one pass, forward and backward.
+"""Hand-written CPU kernels (``fused_kernels=true``): LayerNorm + affine + Mish, and LayerNorm + affine + SimNorm,
+each in one pass per row, forward and backward.
 
-The C++ source (``csrc/ln_mish.cpp``) is compiled on first use with the system C++ compiler (``$CXX`` or ``g++``)
+The C++ source (``csrc/layernorm.cpp``) is compiled on first use with the system C++ compiler (``$CXX`` or ``g++``)
 against the installed torch, for this CPU's vector instructions, and cached under ``$TDMPC2_CACHE`` (default
 ``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as ``torch.ops.tdmpc2.ln_mish`` with
 fake (shape) implementations and autograd, so they work eagerly, under ``torch.compile`` and under autocast.
@@ -25,7 +26,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).parent / "csrc" / "ln_mish.cpp"
+_SOURCE = Path(__file__).parent / "csrc" / "layernorm.cpp"
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
@@ -102,6 +103,27 @@ def _register_python_parts() -> None:
 
     torch.library.register_autograd("tdmpc2::ln_mish", backward, setup_context=setup_context)
 
+    @torch.library.register_fake("tdmpc2::ln_simnorm")
+    def _ln_simnorm_fake(x, x_bias, weight, bias, group):
+        return x.new_empty(x.shape, dtype=torch.float32)
+
+    @torch.library.register_fake("tdmpc2::ln_simnorm_backward")
+    def _ln_simnorm_backward_fake(grad, x, x_bias, weight, bias, group):
+        gxb = weight.new_empty(weight.shape) if x_bias is not None else weight.new_empty(0)
+        return x.new_empty(x.shape), weight.new_empty(weight.shape), bias.new_empty(bias.shape), gxb
+
+    def setup_context_simnorm(ctx, inputs, output):
+        x, x_bias, weight, bias, group = inputs
+        ctx.save_for_backward(x, x_bias, weight, bias)
+        ctx.group = group
+
+    def backward_simnorm(ctx, grad):
+        x, x_bias, weight, bias = ctx.saved_tensors
+        gx, gw, gb, gxb = torch.ops.tdmpc2.ln_simnorm_backward(grad, x, x_bias, weight, bias, ctx.group)
+        return gx, (gxb if x_bias is not None else None), gw, gb, None
+
+    torch.library.register_autograd("tdmpc2::ln_simnorm", backward_simnorm, setup_context=setup_context_simnorm)
+
 
 def available() -> bool:
     """Build (first call only) and load the kernels; False, with one warning, where that is not possible."""
@@ -143,3 +165,22 @@ def ln_mish(
         x = x.contiguous()
     return torch.ops.tdmpc2.ln_mish(x, x_bias, weight, bias, dropout, seed)
 
+
+
+def ln_simnorm(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, group: int, x_bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """SimNorm(layer_norm(x + x_bias) * weight + bias): softmax within consecutive groups of ``group`` features.
+
+    Args:
+        x: (G, R, D) pre-activations, float32 or bfloat16, contiguous rows; D a multiple of ``group``.
+        weight, bias: (G, D) LayerNorm affine parameters (float32). x_bias: optional (G, D) Linear bias.
+    Returns:
+        (G, R, D) contiguous float32 (LayerNorm and softmax run in float32 under autocast too).
+    """
+    weight, bias = weight.float().contiguous(), bias.float().contiguous()
+    if x_bias is not None:
+        x_bias = x_bias.float().contiguous()
+    if x.stride(-1) != 1:
+        x = x.contiguous()
+    return torch.ops.tdmpc2.ln_simnorm(x, x_bias, weight, bias, group)

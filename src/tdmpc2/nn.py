@@ -63,7 +63,8 @@ class NormedLinear(nn.Linear):
     reference so that its checkpoints map one to one.
 
     ``fused`` (set by ``WorldModel.set_fused_kernels``): LayerNorm + Mish by the fused kernel, output in the input's
-    dtype (under bf16 autocast bf16, which the next Linear would cast to anyway).
+    dtype (under bf16 autocast bf16, which the next Linear would cast to anyway); LayerNorm + SimNorm by its fused
+    kernel, output float32 (as the unfused layer's under autocast).
     """
 
     def __init__(self, in_features: int, out_features: int, dropout: float = 0.0, act: nn.Module | None = None):
@@ -80,6 +81,13 @@ class NormedLinear(nn.Linear):
             p = self.dropout.p if self.dropout is not None and self.training else 0.0
             y = kernels.ln_mish(
                 h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), dropout=p,
+                x_bias=self.bias.view(1, -1),
+            )
+            return y.view(h.shape)
+        if isinstance(self.act, SimNorm) and self.dropout is None and use_fused_kernel(x, self.fused):
+            h = F.linear(x, self.weight)
+            y = kernels.ln_simnorm(
+                h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), self.act.dim,
                 x_bias=self.bias.view(1, -1),
             )
             return y.view(h.shape)

@@ -118,7 +118,8 @@ class WorldModel(nn.Module):
         return sizes
 
     def set_fused_kernels(self, enabled: bool) -> None:
-        """Compute every LayerNorm + Mish (all hidden layers) with the fused CPU kernel (tdmpc2.kernels)."""
+        """Compute every LayerNorm + Mish (all hidden layers) and LayerNorm + SimNorm (encoder and dynamics outputs)
+        with the fused CPU kernels (tdmpc2.kernels)."""
         if enabled and not kernels.available():
             raise RuntimeError("the fused C++ kernels could not be built (see the warning above)")
         for m in self.modules():

@@ -1,23 +1,28 @@
-// Fused LayerNorm + affine + Mish for the CPU, forward and backward (tdmpc2.kernels builds and loads this file).
+// Fused LayerNorm + affine + activation kernels for the CPU, forward and backward (tdmpc2.kernels builds and loads
+// this file): ln_mish (every hidden layer: Linear -> LayerNorm -> Mish) and ln_simnorm (the latent outputs of the
+// encoder and the dynamics: Linear -> LayerNorm -> SimNorm).
 //
-// Why: every hidden layer of TD-MPC2 is Linear -> LayerNorm -> Mish. Inductor splits LayerNorm + Mish into four or
-// five passes over the activations (mean, variance, normalise, Mish), each an OpenMP loop with a barrier, and costs
-// about 1.1 ns per element on a 2-core AVX-512 CPU; these kernels do one row at a time while the row sits in L1
-// (about 0.3 ns per element), which is most of the remaining time of a planning call (BENCHMARKS.md).
+// Why: inductor splits LayerNorm + Mish into four or five passes over the activations (mean, variance, normalise,
+// Mish), each an OpenMP loop with a barrier, and costs about 1.1 ns per element on a 2-core AVX-512 CPU; LayerNorm +
+// SimNorm takes seven passes (its group-of-8 softmax runs one masked 16-lane vector per group) at 3-4 ns per element.
+// These kernels do one row at a time while the row sits in L1 (about 0.3-0.5 ns per element), BENCHMARKS.md.
 //
 // x: (G, R, D) float32 or bfloat16 with contiguous rows (stride 1 in D, any strides in G and R, so the transposed
 // output of the shared-input Q layer needs no copy); weight, bias: (G, D) float32 (one LayerNorm affine per group:
-// G = 1 for a plain layer, G = ensemble members for the fused Q-functions). Outputs are contiguous. Statistics and Mish are computed in float32; the
-// output has x's dtype. eps = 1e-5 (torch.nn.LayerNorm's default).
+// G = 1 for a plain layer, G = ensemble members for the fused Q-functions). Outputs are contiguous. Statistics and
+// activations are computed in float32; ln_mish's output has x's dtype, ln_simnorm's is float32 (as LayerNorm and
+// softmax under autocast). eps = 1e-5 (torch.nn.LayerNorm's default).
 //
 // Optional: x_bias (G, D), the preceding Linear's bias, added here (so the matmul runs without its bias epilogue and
-// no separate pass adds it), and dropout before the LayerNorm (the first Q layer, spec §2.1): element c of x is kept with probability 1 - p
-// and scaled by 1 / (1 - p); the mask is a counter-based hash of (c, seed), so the backward regenerates it instead of
-// storing it, and no mask tensor is drawn at all (torch's CPU generator costs ~4.6 ns per element, which was about a
-// sixth of a model_size=1 update). The seed is a 64-bit integer tensor drawn from torch's generator per call.
+// no separate pass adds it), and, for ln_mish, dropout before the LayerNorm (the first Q layer, spec §2.1): element
+// c of x is kept with probability 1 - p and scaled by 1 / (1 - p); the mask is a counter-based hash of (c, seed), so
+// the backward regenerates it instead of storing it, and no mask tensor is drawn at all (torch's CPU generator costs
+// ~4.6 ns per element, which was about a sixth of a model_size=1 update). The seed is a 64-bit integer tensor drawn
+// from torch's generator per call.
 //
 // Mish(v) = v * tanh(softplus(v)) = v * n / (n + 2) with n = e (e + 2), e = exp(min(v, 20)); its derivative is
-// n / (n + 2) + 4 v e (e + 1) / (n + 2)^2 (same algebra as tdmpc2.nn.mish).
+// n / (n + 2) + 4 v e (e + 1) / (n + 2)^2 (same algebra as tdmpc2.nn.mish). SimNorm(v) = softmax within consecutive
+// groups of `group` features (paper Eq. 4), vectorised for the default group of 8.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -28,6 +33,7 @@
 #endif
 
 #include <algorithm>
+#include <type_traits>
 #include <cmath>
 #include <vector>
 
@@ -221,6 +227,21 @@ inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, 
   for (; j < D; ++j) yr[j] = from_f<TO>(mish_s((to_f(xr[j]) - mean) * rstd * wg[j] + bg[j]));
 }
 
+// LayerNorm's input gradient from dxhat (in dxh, overwritten) and xhat: (dxhat - mean(dxhat) - xhat * mean(dxhat *
+// xhat)) * rstd, where s1 and s2 are the two sums over the row.
+inline void layer_norm_input_grad(const float* xh, float* dxh, float s1, float s2, float rstd, int64_t D) {
+  const float m1 = s1 / static_cast<float>(D), m2 = s2 / static_cast<float>(D);
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vm1 = _mm512_set1_ps(m1), vm2 = _mm512_set1_ps(m2), vr = _mm512_set1_ps(rstd);
+  for (; j + W <= D; j += W) {
+    const __m512 d = _mm512_sub_ps(_mm512_sub_ps(load_v(dxh + j), vm1), _mm512_mul_ps(load_v(xh + j), vm2));
+    store_v(dxh + j, _mm512_mul_ps(d, vr));
+  }
+#endif
+  for (; j < D; ++j) dxh[j] = (dxh[j] - m1 - xh[j] * m2) * rstd;
+}
+
 // One row of the backward: dx (float32, into dxh) of the LayerNorm input, accumulating dweight / dbias into gwg, gbg.
 template <typename TI, typename TG>
 inline void backward_row(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg,
@@ -265,24 +286,139 @@ inline void backward_row(const TI* xr, const TG* gr, const float* wg, const floa
     s1 += dxh[j];
     s2 += dxh[j] * xhat;
   }
-  const float m1 = s1 / static_cast<float>(D), m2 = s2 / static_cast<float>(D);
-  j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vm1 = _mm512_set1_ps(m1), vm2 = _mm512_set1_ps(m2);
-  for (; j + W <= D; j += W) {
-    const __m512 d = _mm512_sub_ps(_mm512_sub_ps(load_v(dxh + j), vm1), _mm512_mul_ps(load_v(xh + j), vm2));
-    store_v(dxh + j, _mm512_mul_ps(d, vr));
-  }
-#endif
-  for (; j < D; ++j) dxh[j] = (dxh[j] - m1 - xh[j] * m2) * rstd;
+  layer_norm_input_grad(xh, dxh, s1, s2, rstd, D);
 }
 
-template <typename T>
+// ---- LayerNorm + affine + SimNorm (the latent outputs of the encoder and the dynamics) ----
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+// Max / sum over each aligned group of 8 lanes, broadcast to the group's lanes (SimNorm's default group size).
+inline __m512 group8_max(__m512 v) {
+  v = _mm512_max_ps(v, _mm512_permute_ps(v, 0xB1));           // swap neighbours
+  v = _mm512_max_ps(v, _mm512_permute_ps(v, 0x4E));           // swap pairs
+  return _mm512_max_ps(v, _mm512_shuffle_f32x4(v, v, 0xB1));  // swap the 128-bit quarters of each half
+}
+inline __m512 group8_sum(__m512 v) {
+  v = _mm512_add_ps(v, _mm512_permute_ps(v, 0xB1));
+  v = _mm512_add_ps(v, _mm512_permute_ps(v, 0x4E));
+  return _mm512_add_ps(v, _mm512_shuffle_f32x4(v, v, 0xB1));
+}
+#endif
+
+// In place: softmax within consecutive groups of `group` elements of v (D a multiple of group).
+inline void softmax_groups(float* v, int64_t D, int64_t group) {
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  if (group == 8) {
+    for (; j + W <= D; j += W) {
+      const __m512 x = _mm512_loadu_ps(v + j);
+      const __m512 e = exp_v(_mm512_sub_ps(x, group8_max(x)));
+      _mm512_storeu_ps(v + j, _mm512_mul_ps(e, rcp_v(group8_sum(e))));
+    }
+  }
+#endif
+  for (; j < D; j += group) {
+    float m = v[j], s = 0.0f;
+    for (int64_t k = 1; k < group; ++k) m = std::max(m, v[j + k]);
+    for (int64_t k = 0; k < group; ++k) s += (v[j + k] = std::exp(v[j + k] - m));
+    const float inv = 1.0f / s;
+    for (int64_t k = 0; k < group; ++k) v[j + k] *= inv;
+  }
+}
+
+// One row of the forward: yr = simnorm(layer_norm(xr) * wg + bg), float32.
+template <typename TI>
+inline void simnorm_forward_row(const TI* xr, float* yr, const float* wg, const float* bg, int64_t D, int64_t group) {
+  float mean, rstd;
+  row_stats(xr, D, mean, rstd);
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd);
+  for (; j + W <= D; j += W) {
+    const __m512 xh = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
+    _mm512_storeu_ps(yr + j, _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j)));
+  }
+#endif
+  for (; j < D; ++j) yr[j] = (to_f(xr[j]) - mean) * rstd * wg[j] + bg[j];
+  softmax_groups(yr, D, group);
+}
+
+// One row of the backward (gradient gr of the float32 output): as backward_row, with SimNorm's Jacobian
+// ds -> s * (ds - sum_group(ds * s)) in place of Mish's derivative.
+template <typename TI>
+inline void simnorm_backward_row(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg,
+                                 float* gbg, float* xh, float* dxh, int64_t D, int64_t group) {
+  float mean, rstd;
+  row_stats(xr, D, mean, rstd);
+  for (int64_t j = 0; j < D; ++j) {  // gcc vectorises this loop
+    xh[j] = (to_f(xr[j]) - mean) * rstd;
+    dxh[j] = xh[j] * wg[j] + bg[j];
+  }
+  softmax_groups(dxh, D, group);  // dxh = s
+  float s1 = 0.0f, s2 = 0.0f;
+  int64_t j = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+  if (group == 8) {
+    __m512 a1 = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+    for (; j + W <= D; j += W) {
+      const __m512 s = _mm512_loadu_ps(dxh + j), g = _mm512_loadu_ps(gr + j), xhat = _mm512_loadu_ps(xh + j);
+      const __m512 dv = _mm512_mul_ps(s, _mm512_sub_ps(g, group8_sum(_mm512_mul_ps(g, s))));
+      _mm512_storeu_ps(gwg + j, _mm512_fmadd_ps(dv, xhat, _mm512_loadu_ps(gwg + j)));
+      _mm512_storeu_ps(gbg + j, _mm512_add_ps(dv, _mm512_loadu_ps(gbg + j)));
+      const __m512 d = _mm512_mul_ps(dv, _mm512_loadu_ps(wg + j));
+      a1 = _mm512_add_ps(a1, d);
+      a2 = _mm512_fmadd_ps(d, xhat, a2);
+      _mm512_storeu_ps(dxh + j, d);
+    }
+    s1 = hsum(a1);
+    s2 = hsum(a2);
+  }
+#endif
+  for (; j < D; j += group) {
+    float dot = 0.0f;
+    for (int64_t k = j; k < j + group; ++k) dot += gr[k] * dxh[k];
+    for (int64_t k = j; k < j + group; ++k) {
+      const float dv = dxh[k] * (gr[k] - dot);
+      gwg[k] += dv * xh[k];
+      gbg[k] += dv;
+      dxh[k] = dv * wg[k];
+      s1 += dxh[k];
+      s2 += dxh[k] * xh[k];
+    }
+  }
+  layer_norm_input_grad(xh, dxh, s1, s2, rstd, D);
+}
+
+// The row functions the two kernels plug into forward_impl / backward_impl.
+struct MishRows {
+  template <typename TI, typename TO>
+  void forward(const TI* xr, TO* yr, const float* wg, const float* bg, int64_t D) const {
+    forward_row(xr, yr, wg, bg, D);
+  }
+  template <typename TI, typename TG>
+  void backward(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg, float* xh,
+                float* dxh, int64_t D) const {
+    backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
+  }
+};
+struct SimNormRows {
+  int64_t group;
+  template <typename TI>
+  void forward(const TI* xr, float* yr, const float* wg, const float* bg, int64_t D) const {
+    simnorm_forward_row(xr, yr, wg, bg, D, group);
+  }
+  template <typename TI>
+  void backward(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg, float* gbg, float* xh,
+                float* dxh, int64_t D) const {
+    simnorm_backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D, group);
+  }
+};
+
+template <typename T, typename TO, typename Rows>
 void forward_impl(const at::Tensor& x, const float* xbp, const at::Tensor& w, const at::Tensor& b,
-                  const Dropout& drop, at::Tensor& y) {
+                  const Dropout& drop, at::Tensor& y, const Rows& rows) {
   const int64_t G = x.size(0), R = x.size(1), D = x.size(2), sg = x.stride(0), sr = x.stride(1);
   const T* xp = x.const_data_ptr<T>();
-  T* yp = y.mutable_data_ptr<T>();
+  TO* yp = y.mutable_data_ptr<TO>();
   const float* wp = w.const_data_ptr<float>();
   const float* bp = b.const_data_ptr<float>();
   const bool stage = drop.on || xbp != nullptr;
@@ -293,22 +429,23 @@ void forward_impl(const at::Tensor& x, const float* xbp, const at::Tensor& w, co
       const T* xr = xp + grp * sg + (i % R) * sr;
       if (stage) {
         stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, static_cast<uint64_t>(i * D), D, buf.data());
-        forward_row(static_cast<const float*>(buf.data()), yp + i * D, wp + grp * D, bp + grp * D, D);
+        rows.forward(static_cast<const float*>(buf.data()), yp + i * D, wp + grp * D, bp + grp * D, D);
       } else {
-        forward_row(xr, yp + i * D, wp + grp * D, bp + grp * D, D);
+        rows.forward(xr, yp + i * D, wp + grp * D, bp + grp * D, D);
       }
     }
   });
 }
 
 // Partial sums (per thread) of dweight, dbias and, with an x_bias, of dx_bias: gw/gb/gxb_part (threads, G, D).
-template <typename T>
+// The output gradient gy has type TG (x's dtype for Mish, float32 for SimNorm).
+template <typename T, typename TG, typename Rows>
 void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, const at::Tensor& w,
                    const at::Tensor& b, const Dropout& drop, at::Tensor& gx, at::Tensor& gw_part,
-                   at::Tensor& gb_part, float* gxbp) {
+                   at::Tensor& gb_part, float* gxbp, const Rows& rows) {
   const int64_t G = x.size(0), R = x.size(1), D = x.size(2), sg = x.stride(0), sr = x.stride(1);
   const int64_t gsg = gy.stride(0), gsr = gy.stride(1);
-  const T* gyp = gy.const_data_ptr<T>();
+  const TG* gyp = gy.const_data_ptr<TG>();
   const T* xp = x.const_data_ptr<T>();
   T* gxp = gx.mutable_data_ptr<T>();
   const float* wp = w.const_data_ptr<float>();
@@ -329,14 +466,14 @@ void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, 
       float* gwg = gwp + (tid * G + grp) * D;
       float* gbg = gbp + (tid * G + grp) * D;
       const T* xr = xp + grp * sg + r * sr;
-      const T* gr = gyp + grp * gsg + r * gsr;
+      const TG* gr = gyp + grp * gsg + r * gsr;
       const uint64_t c0 = static_cast<uint64_t>(i * D);
       if (stage) {
         stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, c0, D, xs);
-        backward_row(static_cast<const float*>(xs), gr, wg, bg, gwg, gbg, xh, dxh, D);
+        rows.backward(static_cast<const float*>(xs), gr, wg, bg, gwg, gbg, xh, dxh, D);
         if (drop.on) stage_row(drop, static_cast<const float*>(dxh), nullptr, c0, D, dxh);  // same mask, scale
       } else {
-        backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
+        rows.backward(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
       }
       T* gxr = gxp + i * D;
       float* gxbg = gxbp != nullptr ? gxbp + (tid * G + grp) * D : nullptr;
@@ -357,10 +494,10 @@ void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, 
 }
 
 void check_inputs(const at::Tensor& x, const at::Tensor& w, const at::Tensor& b) {
-  TORCH_CHECK(x.device().is_cpu(), "tdmpc2::ln_mish is a CPU kernel");
-  TORCH_CHECK(x.dim() == 3 && (x.stride(2) == 1 || x.size(2) == 1), "tdmpc2::ln_mish expects (G, R, D) with contiguous rows");
+  TORCH_CHECK(x.device().is_cpu(), "tdmpc2 kernels are CPU kernels");
+  TORCH_CHECK(x.dim() == 3 && (x.stride(2) == 1 || x.size(2) == 1), "tdmpc2 kernels expect (G, R, D) with contiguous rows");
   TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kBFloat16,
-              "tdmpc2::ln_mish supports float32 and bfloat16 inputs");
+              "tdmpc2 kernels support float32 and bfloat16 inputs");
   TORCH_CHECK(w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat, "LayerNorm weight/bias must be float32");
   TORCH_CHECK(w.is_contiguous() && b.is_contiguous() && w.dim() == 2 && b.sizes() == w.sizes() &&
                   w.size(0) == x.size(0) && w.size(1) == x.size(2),
@@ -374,30 +511,19 @@ const float* check_x_bias(const c10::optional<at::Tensor>& xb, const at::Tensor&
   return xb->const_data_ptr<float>();
 }
 
-at::Tensor ln_mish(const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
-                   const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
-  check_inputs(x, weight, bias);
-  const float* xbp = check_x_bias(x_bias, weight);
-  const Dropout drop = make_dropout(p, seed);
-  at::Tensor y = at::empty(x.sizes(), x.options());
-  if (x.scalar_type() == at::kFloat) {
-    forward_impl<float>(x, xbp, weight, bias, drop, y);
-  } else {
-    forward_impl<at::BFloat16>(x, xbp, weight, bias, drop, y);
-  }
-  return y;
-}
-
-// Returns dx, dweight, dbias and dx_bias (an empty tensor without x_bias).
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(
-    const at::Tensor& grad, const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
-    const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
-  check_inputs(x, weight, bias);
-  const float* xbp = check_x_bias(x_bias, weight);
-  const Dropout drop = make_dropout(p, seed);
-  at::Tensor gy = grad.to(x.scalar_type());
+// The output gradient in type `dtype`, with contiguous rows.
+at::Tensor grad_rows(const at::Tensor& grad, const at::Tensor& x, at::ScalarType dtype) {
+  at::Tensor gy = grad.to(dtype);
   if (gy.size(2) > 1 && gy.stride(2) != 1) gy = gy.contiguous();
   TORCH_CHECK(gy.sizes() == x.sizes(), "gradient and input shapes differ");
+  return gy;
+}
+
+// Shared backward driver: dx (x's dtype), dweight, dbias and dx_bias (an empty tensor without x_bias).
+template <typename TG, typename Rows>
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward_common(
+    const at::Tensor& gy, const at::Tensor& x, const float* xbp, const at::Tensor& weight, const at::Tensor& bias,
+    const Dropout& drop, const Rows& rows) {
   at::Tensor gx = at::empty(x.sizes(), x.options());
   const int64_t T = at::get_num_threads();
   at::Tensor gw = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
@@ -406,11 +532,66 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(
                                   : at::empty({0}, weight.options());
   float* gxbp = xbp != nullptr ? gxb.mutable_data_ptr<float>() : nullptr;
   if (x.scalar_type() == at::kFloat) {
-    backward_impl<float>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp);
+    backward_impl<float, std::conditional_t<std::is_same_v<TG, void>, float, TG>>(
+        gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
   } else {
-    backward_impl<at::BFloat16>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp);
+    backward_impl<at::BFloat16, std::conditional_t<std::is_same_v<TG, void>, at::BFloat16, TG>>(
+        gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
   }
   return {gx, gw.sum(0), gb.sum(0), xbp != nullptr ? gxb.sum(0) : gxb};
+}
+
+at::Tensor ln_mish(const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+                   const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias);
+  const float* xbp = check_x_bias(x_bias, weight);
+  const Dropout drop = make_dropout(p, seed);
+  at::Tensor y = at::empty(x.sizes(), x.options());
+  if (x.scalar_type() == at::kFloat) {
+    forward_impl<float, float>(x, xbp, weight, bias, drop, y, MishRows{});
+  } else {
+    forward_impl<at::BFloat16, at::BFloat16>(x, xbp, weight, bias, drop, y, MishRows{});
+  }
+  return y;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(
+    const at::Tensor& grad, const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+    const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
+  check_inputs(x, weight, bias);
+  const float* xbp = check_x_bias(x_bias, weight);
+  // The gradient in x's dtype (void: "same as x").
+  return backward_common<void>(grad_rows(grad, x, x.scalar_type()), x, xbp, weight, bias, make_dropout(p, seed),
+                               MishRows{});
+}
+
+void check_group(const at::Tensor& x, int64_t group) {
+  TORCH_CHECK(group > 0 && x.size(2) % group == 0, "SimNorm group size ", group, " does not divide ", x.size(2));
+}
+
+// Float32 output whatever x's dtype (as LayerNorm and softmax under autocast).
+at::Tensor ln_simnorm(const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+                      const at::Tensor& bias, int64_t group) {
+  check_inputs(x, weight, bias);
+  check_group(x, group);
+  const float* xbp = check_x_bias(x_bias, weight);
+  at::Tensor y = at::empty(x.sizes(), x.options().dtype(at::kFloat));
+  if (x.scalar_type() == at::kFloat) {
+    forward_impl<float, float>(x, xbp, weight, bias, Dropout{}, y, SimNormRows{group});
+  } else {
+    forward_impl<at::BFloat16, float>(x, xbp, weight, bias, Dropout{}, y, SimNormRows{group});
+  }
+  return y;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_simnorm_backward(
+    const at::Tensor& grad, const at::Tensor& x, const c10::optional<at::Tensor>& x_bias, const at::Tensor& weight,
+    const at::Tensor& bias, int64_t group) {
+  check_inputs(x, weight, bias);
+  check_group(x, group);
+  const float* xbp = check_x_bias(x_bias, weight);
+  return backward_common<float>(grad_rows(grad, x, at::kFloat), x, xbp, weight, bias, Dropout{},
+                                SimNormRows{group});
 }
 
 }  // namespace
@@ -419,9 +600,14 @@ TORCH_LIBRARY(tdmpc2, m) {
   m.def("ln_mish(Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, Tensor? seed) -> Tensor");
   m.def("ln_mish_backward(Tensor grad, Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, "
         "Tensor? seed) -> (Tensor, Tensor, Tensor, Tensor)");
+  m.def("ln_simnorm(Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, int group) -> Tensor");
+  m.def("ln_simnorm_backward(Tensor grad, Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, int group) "
+        "-> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(tdmpc2, CPU, m) {
   m.impl("ln_mish", &ln_mish);
   m.impl("ln_mish_backward", &ln_mish_backward);
+  m.impl("ln_simnorm", &ln_simnorm);
+  m.impl("ln_simnorm_backward", &ln_simnorm_backward);
 }
