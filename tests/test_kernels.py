@@ -1,7 +1,7 @@
-"""The fused C++ LayerNorm + Mish kernels (tdmpc2.kernels, ``fused_kernels=true``) against the plain torch code:
-forward and backward in float32 (to ~1e-6) and bfloat16 (to bf16 rounding), both group layouts, row lengths that
-are not a multiple of the vector width, dropout with the documented hash mask, and whole agents (plan and update)
-eagerly and compiled."""
+"""The fused C++ LayerNorm + Mish and LayerNorm + SimNorm kernels (tdmpc2.kernels, ``fused_kernels=true``) against
+the plain torch code: forward and backward in float32 (to ~1e-6) and bfloat16 (to bf16 rounding), both group
+layouts, row lengths that are not a multiple of the vector width, dropout with the documented hash mask, and whole
+agents (plan and update) eagerly and compiled."""
 
 import numpy as np
 import pytest
@@ -76,6 +76,64 @@ def test_forward_backward_match_torch(dtype, tol, G, R, D, groups_first, with_x_
     for got, want in pairs:
         assert rel_err(got, want) < 2 * tol
     assert with_x_bias or xb.grad is None
+
+
+def simnorm_reference(x, w, b, group, xb=None):
+    """softmax over groups of ``group`` of layer_norm(x + xb) * w + b, float32 math: x (G, R, D), w/b/xb (G, D)."""
+    x = x.float()
+    if xb is not None:
+        x = x + xb.unsqueeze(1)
+    v = F.layer_norm(x, (x.shape[-1],)) * w.unsqueeze(1) + b.unsqueeze(1)
+    return F.softmax(v.view(*v.shape[:-1], -1, group), dim=-1).view(v.shape)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 5e-6), (torch.bfloat16, 2e-2)])
+@pytest.mark.parametrize("G,R,D,group,groups_first", [
+    (1, 37, 128, 8, True), (2, 20, 512, 8, False), (1, 9, 40, 8, True), (1, 7, 48, 4, True), (2, 6, 32, 16, True),
+])
+@pytest.mark.parametrize("with_x_bias", [False, True])
+def test_simnorm_kernel_matches_torch(dtype, tol, G, R, D, group, groups_first, with_x_bias):
+    """ln_simnorm: float32 output for float32 and bf16 inputs; the default group of 8 (vectorised, with a scalar
+    tail when D is not a multiple of 16) and other group sizes (scalar)."""
+    torch.manual_seed(1)
+    shape = (G, R, D) if groups_first else (R, G, D)
+    x = (torch.randn(shape) * 3 + 1).to(dtype).requires_grad_()
+    w = (torch.randn(G, D) * 0.5 + 1).requires_grad_()
+    b, xb = (torch.randn(G, D).requires_grad_() for _ in range(2))
+    view = lambda t: t if groups_first else t.transpose(0, 1)
+    y = kernels.ln_simnorm(view(x), w, b, group, x_bias=xb if with_x_bias else None)
+    assert y.dtype == torch.float32 and y.shape == (G, R, D)
+    x2, w2, b2, xb2 = (t.detach().float().clone().requires_grad_() for t in (x, w, b, xb))
+    y2 = simnorm_reference(view(x2), w2, b2, group, xb=xb2 if with_x_bias else None)
+    assert (y - y2).abs().max().item() < 3e-6  # float32 math on the same (rounded) inputs
+    assert torch.allclose(y.view(G, R, -1, group).sum(-1), torch.ones(()), atol=1e-6)
+    gy = torch.randn(G, R, D)
+    (y * gy).sum().backward()
+    (y2 * gy).sum().backward()
+    pairs = [(x.grad, x2.grad), (w.grad, w2.grad), (b.grad, b2.grad)] + ([(xb.grad, xb2.grad)] if with_x_bias else [])
+    for got, want in pairs:
+        assert rel_err(got, want) < tol
+
+
+def test_fused_model_uses_both_kernels(monkeypatch):
+    """With fused kernels on, every hidden layer goes through ln_mish and the latent outputs (encoder, dynamics)
+    through ln_simnorm."""
+    from tdmpc2 import nn as tnn
+    from tdmpc2.world_model import WorldModel
+
+    calls = {"ln_mish": 0, "ln_simnorm": 0}
+    for name in calls:
+        fn = getattr(kernels, name)
+        monkeypatch.setattr(tnn.kernels, name, lambda *a, _fn=fn, _n=name, **k: calls.__setitem__(_n, calls[_n] + 1)
+                            or _fn(*a, **k))
+    cfg = parse_overrides(tiny_overrides())
+    model = WorldModel(cfg, (5,), 1).eval()
+    model.set_fused_kernels(True)
+    with torch.no_grad():
+        z = model.encode(torch.randn(4, 5))
+        model.next(z, torch.zeros(4, 1))
+    # encoder: num_enc_layers - 1 hidden layers (at least one) and its output; dynamics: two hidden layers, output
+    assert calls == {"ln_mish": max(cfg.num_enc_layers - 1, 1) + 2, "ln_simnorm": 2}
 
 
 def test_dropout_mask_is_the_documented_hash():

@@ -110,6 +110,20 @@ inline __m512 exp_v(__m512 x) {
   p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
   return _mm512_scalef_ps(p, k);
 }
+// exp to about 4e-5 relative error (degree-4 Taylor polynomial, one-constant range reduction): for bfloat16
+// outputs, whose spacing is 2^-8, at two thirds of exp_v's instructions.
+inline __m512 exp_bf16_v(__m512 x) {
+  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(20.0f));
+  const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  const __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693147180559945f), x);
+  __m512 p = _mm512_set1_ps(1.0f / 24.0f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  return _mm512_scalef_ps(p, k);
+}
 // 1 / x from the 14-bit estimate and one Newton step (~1 ulp away from a division, at a fraction of its cost).
 inline __m512 rcp_v(__m512 x) {
   const __m512 r = _mm512_rcp14_ps(x);
@@ -219,9 +233,17 @@ inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, 
   for (; j + W <= D; j += W) {
     const __m512 xh = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
     const __m512 v = _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j));
-    const __m512 e = exp_v(v);
-    const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-    store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), rcp_v(_mm512_add_ps(n, two))));
+    if constexpr (std::is_same_v<TO, at::BFloat16>) {
+      // Rounded to bfloat16 next: the short exp and the bare 14-bit reciprocal (errors ~1e-4 against a spacing of
+      // 2^-8; the float32 path below stays within about 1 ulp of torch).
+      const __m512 e = exp_bf16_v(v);
+      const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
+      store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), _mm512_rcp14_ps(_mm512_add_ps(n, two))));
+    } else {
+      const __m512 e = exp_v(v);
+      const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
+      store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), rcp_v(_mm512_add_ps(n, two))));
+    }
   }
 #endif
   for (; j < D; ++j) yr[j] = from_f<TO>(mish_s((to_f(xr[j]) - mean) * rstd * wg[j] + bg[j]));
