@@ -222,6 +222,14 @@ inline void stage_row(const Dropout& d, const T* xr, const float* xb, uint64_t c
   }
 }
 
+// stage_row into buf for row i (group grp) of the (G, R, D) layout; returns buf.
+template <typename T>
+inline const float* xs_stage(const Dropout& d, const T* xr, const float* xbp, int64_t grp, uint64_t c0, int64_t D,
+                             float* buf) {
+  stage_row(d, xr, xbp != nullptr ? xbp + grp * D : nullptr, c0, D, buf);
+  return buf;
+}
+
 // One row of the forward: yr = mish(layer_norm(xr) * wg + bg).
 template <typename TI, typename TO>
 inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, int64_t D) {
@@ -249,24 +257,37 @@ inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, 
   for (; j < D; ++j) yr[j] = from_f<TO>(mish_s((to_f(xr[j]) - mean) * rstd * wg[j] + bg[j]));
 }
 
-// LayerNorm's input gradient from dxhat (in dxh, overwritten) and xhat: (dxhat - mean(dxhat) - xhat * mean(dxhat *
-// xhat)) * rstd, where s1 and s2 are the two sums over the row.
-inline void layer_norm_input_grad(const float* xh, float* dxh, float s1, float s2, float rstd, int64_t D) {
-  const float m1 = s1 / static_cast<float>(D), m2 = s2 / static_cast<float>(D);
+// What a backward row leaves for the LayerNorm input gradient: xhat in xh, dxhat in dxh, and these.
+struct RowGrad {
+  float s1, s2, rstd;  // sums of dxhat and dxhat * xhat over the row; 1 / std
+};
+
+// LayerNorm's input gradient (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat)) * rstd into out (type TO; may alias
+// dxh), also added to gxb where that is given (the Linear bias's gradient, per-thread partial sums).
+template <typename TO>
+inline void layer_norm_input_grad(const float* xh, const float* dxh, const RowGrad& g, int64_t D, TO* out,
+                                  float* gxb) {
+  const float m1 = g.s1 / static_cast<float>(D), m2 = g.s2 / static_cast<float>(D), rstd = g.rstd;
   int64_t j = 0;
 #if defined(__AVX512F__) && defined(__AVX512BW__)
   const __m512 vm1 = _mm512_set1_ps(m1), vm2 = _mm512_set1_ps(m2), vr = _mm512_set1_ps(rstd);
   for (; j + W <= D; j += W) {
     const __m512 d = _mm512_sub_ps(_mm512_sub_ps(load_v(dxh + j), vm1), _mm512_mul_ps(load_v(xh + j), vm2));
-    store_v(dxh + j, _mm512_mul_ps(d, vr));
+    const __m512 v = _mm512_mul_ps(d, vr);
+    store_v(out + j, v);
+    if (gxb != nullptr) _mm512_storeu_ps(gxb + j, _mm512_add_ps(_mm512_loadu_ps(gxb + j), v));
   }
 #endif
-  for (; j < D; ++j) dxh[j] = (dxh[j] - m1 - xh[j] * m2) * rstd;
+  for (; j < D; ++j) {
+    const float v = (dxh[j] - m1 - xh[j] * m2) * rstd;
+    out[j] = from_f<TO>(v);
+    if (gxb != nullptr) gxb[j] += v;
+  }
 }
 
-// One row of the backward: dx (float32, into dxh) of the LayerNorm input, accumulating dweight / dbias into gwg, gbg.
+// One row of the backward up to dxhat (see RowGrad), accumulating dweight / dbias into gwg, gbg.
 template <typename TI, typename TG>
-inline void backward_row(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg,
+inline RowGrad backward_row(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg,
                          float* xh, float* dxh, int64_t D) {
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
@@ -280,9 +301,11 @@ inline void backward_row(const TI* xr, const TG* gr, const float* wg, const floa
     const __m512 xhat = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
     const __m512 wv = load_v(wg + j);
     const __m512 v = _mm512_fmadd_ps(xhat, wv, load_v(bg + j));
-    const __m512 e = exp_v(v);
+    // A bfloat16 gradient carries 2^-9 relative rounding already: the short exp and bare reciprocal suffice.
+    constexpr bool lo = std::is_same_v<TG, at::BFloat16>;
+    const __m512 e = lo ? exp_bf16_v(v) : exp_v(v);
     const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-    const __m512 q = rcp_v(_mm512_add_ps(n, two));
+    const __m512 q = lo ? _mm512_rcp14_ps(_mm512_add_ps(n, two)) : rcp_v(_mm512_add_ps(n, two));
     const __m512 t = _mm512_mul_ps(_mm512_mul_ps(four, v), _mm512_mul_ps(e, _mm512_add_ps(e, one)));
     const __m512 dm = _mm512_fmadd_ps(t, _mm512_mul_ps(q, q), _mm512_mul_ps(n, q));
     const __m512 dv = _mm512_mul_ps(load_v(gr + j), dm);
@@ -308,7 +331,7 @@ inline void backward_row(const TI* xr, const TG* gr, const float* wg, const floa
     s1 += dxh[j];
     s2 += dxh[j] * xhat;
   }
-  layer_norm_input_grad(xh, dxh, s1, s2, rstd, D);
+  return {s1, s2, rstd};
 }
 
 // ---- LayerNorm + affine + SimNorm (the latent outputs of the encoder and the dynamics) ----
@@ -367,7 +390,7 @@ inline void simnorm_forward_row(const TI* xr, float* yr, const float* wg, const 
 // One row of the backward (gradient gr of the float32 output): as backward_row, with SimNorm's Jacobian
 // ds -> s * (ds - sum_group(ds * s)) in place of Mish's derivative.
 template <typename TI>
-inline void simnorm_backward_row(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg,
+inline RowGrad simnorm_backward_row(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg,
                                  float* gbg, float* xh, float* dxh, int64_t D, int64_t group) {
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
@@ -407,7 +430,7 @@ inline void simnorm_backward_row(const TI* xr, const float* gr, const float* wg,
       s2 += dxh[k] * xh[k];
     }
   }
-  layer_norm_input_grad(xh, dxh, s1, s2, rstd, D);
+  return {s1, s2, rstd};
 }
 
 // The row functions the two kernels plug into forward_impl / backward_impl.
@@ -417,9 +440,9 @@ struct MishRows {
     forward_row(xr, yr, wg, bg, D);
   }
   template <typename TI, typename TG>
-  void backward(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg, float* xh,
-                float* dxh, int64_t D) const {
-    backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
+  RowGrad backward(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg, float* xh,
+                   float* dxh, int64_t D) const {
+    return backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
   }
 };
 struct SimNormRows {
@@ -429,9 +452,9 @@ struct SimNormRows {
     simnorm_forward_row(xr, yr, wg, bg, D, group);
   }
   template <typename TI>
-  void backward(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg, float* gbg, float* xh,
-                float* dxh, int64_t D) const {
-    simnorm_backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D, group);
+  RowGrad backward(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg, float* gbg,
+                   float* xh, float* dxh, int64_t D) const {
+    return simnorm_backward_row(xr, gr, wg, bg, gwg, gbg, xh, dxh, D, group);
   }
 };
 
@@ -490,15 +513,17 @@ void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, 
       const T* xr = xp + grp * sg + r * sr;
       const TG* gr = gyp + grp * gsg + r * gsr;
       const uint64_t c0 = static_cast<uint64_t>(i * D);
-      if (stage) {
-        stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, c0, D, xs);
-        rows.backward(static_cast<const float*>(xs), gr, wg, bg, gwg, gbg, xh, dxh, D);
-        if (drop.on) stage_row(drop, static_cast<const float*>(dxh), nullptr, c0, D, dxh);  // same mask, scale
-      } else {
-        rows.backward(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
-      }
+      const RowGrad rg = stage ? rows.backward(static_cast<const float*>(xs_stage(drop, xr, xbp, grp, c0, D, xs)),
+                                               gr, wg, bg, gwg, gbg, xh, dxh, D)
+                               : rows.backward(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
       T* gxr = gxp + i * D;
       float* gxbg = gxbp != nullptr ? gxbp + (tid * G + grp) * D : nullptr;
+      if (!drop.on) {
+        layer_norm_input_grad(xh, dxh, rg, D, gxr, gxbg);  // one pass: dx, and the bias gradient
+        continue;
+      }
+      layer_norm_input_grad(xh, dxh, rg, D, dxh, static_cast<float*>(nullptr));
+      stage_row(drop, static_cast<const float*>(dxh), nullptr, c0, D, dxh);  // the same mask and scale
       int64_t j = 0;
 #if defined(__AVX512F__) && defined(__AVX512BW__)
       for (; j + W <= D; j += W) {
