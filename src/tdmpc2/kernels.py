@@ -3,10 +3,10 @@ each in one pass per row, forward and backward.
 
 The C++ source (``csrc/layernorm.cpp``) is compiled on first use with the system C++ compiler (``$CXX`` or ``g++``)
 against the installed torch, for this CPU's vector instructions, and cached under ``$TDMPC2_CACHE`` (default
-``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as ``torch.ops.tdmpc2.ln_mish`` with
-fake (shape) implementations and autograd, so they work eagerly, under ``torch.compile`` and under autocast.
-Where no compiler is available the build fails with a logged warning and the model falls back to the plain
-torch code (``available()`` is false); nothing else changes.
+``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as ``torch.ops.tdmpc2.ln_mish`` and
+``torch.ops.tdmpc2.ln_simnorm`` with fake (shape) implementations and autograd, so they work eagerly, under
+``torch.compile`` and under autocast. Where no compiler is available the build fails with a logged warning and
+the model falls back to the plain torch code (``available()`` is false); nothing else changes.
 """
 
 from __future__ import annotations
@@ -164,7 +164,6 @@ def ln_mish(
     if x.stride(-1) != 1:
         x = x.contiguous()
     return torch.ops.tdmpc2.ln_mish(x, x_bias, weight, bias, dropout, seed)
-
 
 
 def ln_simnorm(

@@ -288,7 +288,7 @@ inline void layer_norm_input_grad(const float* xh, const float* dxh, const RowGr
 // One row of the backward up to dxhat (see RowGrad), accumulating dweight / dbias into gwg, gbg.
 template <typename TI, typename TG>
 inline RowGrad backward_row(const TI* xr, const TG* gr, const float* wg, const float* bg, float* gwg, float* gbg,
-                         float* xh, float* dxh, int64_t D) {
+                            float* xh, float* dxh, int64_t D) {
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
   float s1 = 0.0f, s2 = 0.0f;  // sums of dxhat and dxhat * xhat over the row
@@ -391,7 +391,7 @@ inline void simnorm_forward_row(const TI* xr, float* yr, const float* wg, const 
 // ds -> s * (ds - sum_group(ds * s)) in place of Mish's derivative.
 template <typename TI>
 inline RowGrad simnorm_backward_row(const TI* xr, const float* gr, const float* wg, const float* bg, float* gwg,
-                                 float* gbg, float* xh, float* dxh, int64_t D, int64_t group) {
+                                    float* gbg, float* xh, float* dxh, int64_t D, int64_t group) {
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
   for (int64_t j = 0; j < D; ++j) {  // gcc vectorises this loop
