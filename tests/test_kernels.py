@@ -279,3 +279,48 @@ def test_without_a_compiler_the_model_falls_back_to_torch(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "not available" in proc.stderr
+
+
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86 compiler flag")
+def test_portable_scalar_build_matches_and_stays_off_by_default(tmp_path):
+    """Built without AVX-512 (as on AVX2-only laptops): the scalar loops give the same results as this machine's
+    build (dropout mask included), and fused_kernels=auto leaves them off (they are slower than inductor's code)."""
+    import subprocess
+    import sys
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 33, 40)
+    w, b, xb = (torch.randn(2, 40) for _ in range(3))
+    g = torch.randn(2, 33, 40)
+    seed = torch.tensor([987654321])
+    inputs = tmp_path / "inputs.pt"
+    torch.save({"x": x, "w": w, "b": b, "xb": xb, "g": g, "seed": seed}, inputs)
+
+    # The same ops on the same inputs in both builds (this process, and the portable build in a subprocess).
+    compute = (
+        "out = {'mish': ops.ln_mish(x, xb, w, b, 0.1, seed),\n"
+        "       'mish_bwd': ops.ln_mish_backward(g, x, xb, w, b, 0.1, seed),\n"
+        "       'mish_bf16': ops.ln_mish(x.bfloat16(), xb, w, b, 0.0, None),\n"
+        "       'simnorm': ops.ln_simnorm(x, xb, w, b, 8),\n"
+        "       'simnorm_bwd': ops.ln_simnorm_backward(g, x, xb, w, b, 8)}\n"
+    )
+    code = (
+        "import torch; from tdmpc2 import kernels; from tdmpc2.agent import resolve_fast_path\n"
+        "from tdmpc2.config import parse_overrides\n"
+        "assert kernels.available() and not kernels.vectorized()\n"
+        "cfg = resolve_fast_path(parse_overrides(['task=cartpole-swingup', 'device=cpu']))\n"
+        "assert cfg.compile and not cfg.fused_kernels\n"
+        f"d = torch.load({str(inputs)!r}); ops = torch.ops.tdmpc2; x, w, b, xb, g, seed = d.values()\n"
+        + compute
+        + f"torch.save(out, {str(tmp_path / 'out.pt')!r})\n"
+    )
+    env = {**__import__("os").environ, "TDMPC2_CXXFLAGS": "-mno-avx512f", "TDMPC2_CACHE": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ns = {"ops": torch.ops.tdmpc2, "x": x, "w": w, "b": b, "xb": xb, "g": g, "seed": seed}
+    exec(compute, ns)
+    got, want = torch.load(tmp_path / "out.pt"), ns["out"]
+    for key in want:
+        for a, c in zip(*(t if isinstance(t, tuple) else (t,) for t in (got[key], want[key])), strict=True):
+            tol = 2e-2 if a.dtype == torch.bfloat16 else 2e-5
+            assert rel_err(a, c) < tol, key

@@ -62,8 +62,9 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
     CPU: compile=true (BENCHMARKS.md: 2.5-2.75x float32 eager on plan+update at model sizes 1, 5 and 19; the same
     learning as float32 eager on cartpole-balance and cartpole-swingup, 3 seeds each), with bfloat16 autocast where
     the CPU has bf16 instructions. GPU and other devices: float32 eager, the reference's numerics, until the GPU
-    paths are measured. fused_kernels=auto: our C++ LayerNorm + Mish kernels wherever compile is on on a CPU and
-    they build (1.3x on top of compile + bf16, BENCHMARKS.md). Explicit values win.
+    paths are measured. fused_kernels=auto: our C++ LayerNorm kernels wherever compile is on on a CPU and they build
+    with their AVX-512 path (about 1.8x on top of compile + bf16, BENCHMARKS.md; their portable scalar path, on
+    AVX2-only CPUs, is slower than inductor's code). Explicit values win.
     """
     device = device or resolve_device(cfg.device)
     on_cpu = device.type == "cpu"
@@ -73,7 +74,7 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
         dtype = "bfloat16" if on_cpu and compile_ and cpu_has_bf16() else "float32"
     fused = cfg.fused_kernels
     if fused is None:
-        fused = on_cpu and compile_ and kernels.available()
+        fused = on_cpu and compile_ and kernels.vectorized()
     elif fused and not on_cpu:
         raise ValueError("fused_kernels=true is a CPU kernel; on this device use fused_kernels=auto or false")
     elif fused and not kernels.available():

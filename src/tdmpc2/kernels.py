@@ -49,7 +49,9 @@ def _build() -> Path:
     """Compile the kernels (once per source, torch version and CPU) and return the shared library's path."""
     cap = torch.backends.cpu.get_cpu_capability()  # "AVX512", "AVX2", "DEFAULT", ...
     src = _SOURCE.read_bytes()
-    key = hashlib.sha256(b"|".join([src, torch.__version__.encode(), cap.encode(), _cpu_model().encode()]))
+    extra = os.environ.get("TDMPC2_CXXFLAGS", "").split()  # e.g. -mno-avx512f: the portable scalar path
+    key = hashlib.sha256(b"|".join([src, torch.__version__.encode(), cap.encode(), _cpu_model().encode(),
+                                    " ".join(extra).encode()]))
     out_dir = _cache_dir() / key.hexdigest()[:16]
     lib = out_dir / "libtdmpc2_kernels.so"
     if lib.exists():
@@ -64,6 +66,7 @@ def _build() -> Path:
     if cap != "DEFAULT":
         flags += [f"-DCPU_CAPABILITY={cap}", f"-DCPU_CAPABILITY_{cap}"]
     flags.append(f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}")
+    flags += extra
     includes = [f"-I{torch_dir / 'include'}", f"-I{torch_dir / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]
     libs = [f"-L{torch_dir / 'lib'}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{torch_dir / 'lib'}"]
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -137,6 +140,13 @@ def available() -> bool:
                 log.warning("fused_kernels: the C++ kernels are not available (%s); using plain torch ops", exc)
                 _state["ok"] = False
         return bool(_state["ok"])
+
+
+def vectorized() -> bool:
+    """True where the kernels were built with their AVX-512 path. Elsewhere (AVX2-only CPUs, most laptops; ARM)
+    only their portable scalar loops exist, which are correct but about 2x slower than inductor's generated code
+    on an AVX2 build (BENCHMARKS.md), so ``fused_kernels=auto`` leaves them off there."""
+    return available() and torch.ops.tdmpc2.vector_width() > 0
 
 
 def ln_mish(

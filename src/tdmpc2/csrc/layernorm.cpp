@@ -641,9 +641,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_simnorm_backward(
                                 SimNormRows{group});
 }
 
+// Elements per vector of the hand-vectorised path; 0 where only the portable scalar loops were compiled.
+int64_t vector_width() { return W; }
+
 }  // namespace
 
 TORCH_LIBRARY(tdmpc2, m) {
+  m.def("vector_width() -> int", &vector_width);
   m.def("ln_mish(Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, Tensor? seed) -> Tensor");
   m.def("ln_mish_backward(Tensor grad, Tensor x, Tensor? x_bias, Tensor weight, Tensor bias, float p, "
         "Tensor? seed) -> (Tensor, Tensor, Tensor, Tensor)");
