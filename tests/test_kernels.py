@@ -281,10 +281,12 @@ def test_without_a_compiler_the_model_falls_back_to_torch(tmp_path):
     assert "not available" in proc.stderr
 
 
-@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86 compiler flag")
-def test_portable_scalar_build_matches_and_stays_off_by_default(tmp_path):
-    """Built without AVX-512 (as on AVX2-only laptops): the scalar loops give the same results as this machine's
-    build (dropout mask included), and fused_kernels=auto leaves them off (they are slower than inductor's code)."""
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86 compiler flags")
+@pytest.mark.parametrize("flags,width", [("-mno-avx512f", 8), ("-mno-avx512f -mno-avx2 -mno-fma", 0)])
+def test_avx2_and_scalar_builds_match(tmp_path, flags, width):
+    """Built without AVX-512: the AVX2 path (8 lanes, most laptops) and the portable scalar loops give this
+    machine's results (dropout mask included; bf16 outputs to one bf16 rounding); fused_kernels=auto uses the
+    AVX2 path and leaves the scalar loops off (slower than inductor's code, BENCHMARKS.md)."""
     import subprocess
     import sys
 
@@ -307,14 +309,14 @@ def test_portable_scalar_build_matches_and_stays_off_by_default(tmp_path):
     code = (
         "import torch; from tdmpc2 import kernels; from tdmpc2.agent import resolve_fast_path\n"
         "from tdmpc2.config import parse_overrides\n"
-        "assert kernels.available() and not kernels.vectorized()\n"
+        f"assert kernels.available() and torch.ops.tdmpc2.vector_width() == {width}\n"
         "cfg = resolve_fast_path(parse_overrides(['task=cartpole-swingup', 'device=cpu']))\n"
-        "assert cfg.compile and not cfg.fused_kernels\n"
+        f"assert cfg.compile and cfg.fused_kernels == {width > 0}\n"
         f"d = torch.load({str(inputs)!r}); ops = torch.ops.tdmpc2; x, w, b, xb, g, seed = d.values()\n"
         + compute
         + f"torch.save(out, {str(tmp_path / 'out.pt')!r})\n"
     )
-    env = {**__import__("os").environ, "TDMPC2_CXXFLAGS": "-mno-avx512f", "TDMPC2_CACHE": str(tmp_path)}
+    env = {**__import__("os").environ, "TDMPC2_CXXFLAGS": flags, "TDMPC2_CACHE": str(tmp_path)}
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     ns = {"ops": torch.ops.tdmpc2, "x": x, "w": w, "b": b, "xb": xb, "g": g, "seed": seed}

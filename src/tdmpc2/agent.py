@@ -63,8 +63,8 @@ def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config
     learning as float32 eager on cartpole-balance and cartpole-swingup, 3 seeds each), with bfloat16 autocast where
     the CPU has bf16 instructions. GPU and other devices: float32 eager, the reference's numerics, until the GPU
     paths are measured. fused_kernels=auto: our C++ LayerNorm kernels wherever compile is on on a CPU and they build
-    with their AVX-512 path (about 1.8x on top of compile + bf16, BENCHMARKS.md; their portable scalar path, on
-    AVX2-only CPUs, is slower than inductor's code). Explicit values win.
+    with a vector path, AVX-512 or AVX2 (about 1.8x on top of compile + bf16 with AVX-512, BENCHMARKS.md; their
+    portable scalar loops are slower than inductor's code). Explicit values win.
     """
     device = device or resolve_device(cfg.device)
     on_cpu = device.type == "cpu"

@@ -49,7 +49,7 @@ def _build() -> Path:
     """Compile the kernels (once per source, torch version and CPU) and return the shared library's path."""
     cap = torch.backends.cpu.get_cpu_capability()  # "AVX512", "AVX2", "DEFAULT", ...
     src = _SOURCE.read_bytes()
-    extra = os.environ.get("TDMPC2_CXXFLAGS", "").split()  # e.g. -mno-avx512f: the portable scalar path
+    extra = os.environ.get("TDMPC2_CXXFLAGS", "").split()  # e.g. -mno-avx512f: the AVX2 path
     key = hashlib.sha256(b"|".join([src, torch.__version__.encode(), cap.encode(), _cpu_model().encode(),
                                     " ".join(extra).encode()]))
     out_dir = _cache_dir() / key.hexdigest()[:16]
@@ -143,9 +143,9 @@ def available() -> bool:
 
 
 def vectorized() -> bool:
-    """True where the kernels were built with their AVX-512 path. Elsewhere (AVX2-only CPUs, most laptops; ARM)
-    only their portable scalar loops exist, which are correct but about 2x slower than inductor's generated code
-    on an AVX2 build (BENCHMARKS.md), so ``fused_kernels=auto`` leaves them off there."""
+    """True where the kernels were built with a hand-vectorised path (AVX-512, or AVX2 + FMA). Elsewhere (older
+    x86, ARM) only their portable scalar loops exist, which are correct but about 2x slower than inductor's
+    generated code (BENCHMARKS.md), so ``fused_kernels=auto`` leaves them off there."""
     return available() and torch.ops.tdmpc2.vector_width() > 0
 
 

@@ -5,7 +5,9 @@
 // Why: inductor splits LayerNorm + Mish into four or five passes over the activations (mean, variance, normalise,
 // Mish), each an OpenMP loop with a barrier, and costs about 1.1 ns per element on a 2-core AVX-512 CPU; LayerNorm +
 // SimNorm takes seven passes (its group-of-8 softmax runs one masked 16-lane vector per group) at 3-4 ns per element.
-// These kernels do one row at a time while the row sits in L1 (about 0.3-0.5 ns per element), BENCHMARKS.md.
+// These kernels do one row at a time while the row sits in L1 (about 0.3-0.5 ns per element), BENCHMARKS.md. The
+// vector path exists for AVX-512 (16 lanes) and AVX2 + FMA (8 lanes, through the same v* wrappers); elsewhere the
+// portable scalar loops run (correct, but slower than inductor's code: tdmpc2.kernels.vectorized() is false).
 //
 // x: (G, R, D) float32 or bfloat16 with contiguous rows (stride 1 in D, any strides in G and R, so the transposed
 // output of the shared-input Q layer needs no copy); weight, bias: (G, D) float32 (one LayerNorm affine per group:
@@ -28,7 +30,15 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
-#if defined(__AVX512F__)
+// The hand-vectorised path: AVX-512 (16 lanes) or AVX2 + FMA (8 lanes); otherwise portable scalar loops only.
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+#define TDMPC2_VEC 512
+#elif defined(__AVX2__) && defined(__FMA__)
+#define TDMPC2_VEC 256
+#else
+#define TDMPC2_VEC 0
+#endif
+#if TDMPC2_VEC
 #include <immintrin.h>
 #endif
 
@@ -92,8 +102,20 @@ inline float dmish_s(float v) {
   return n * q + 4.0f * v * e * (e + 1.0f) * q * q;
 }
 
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC == 512
 constexpr int64_t W = 16;
+// Element-wise wrappers the row functions below are written in (one per instruction; the same names for AVX2).
+using vf = __m512;
+inline vf vset(float x) { return _mm512_set1_ps(x); }
+inline vf vzero() { return _mm512_setzero_ps(); }
+inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
+inline vf vsub(vf a, vf b) { return _mm512_sub_ps(a, b); }
+inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
+inline vf vfma(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }
+inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }
+inline vf vloadu(const float* p) { return _mm512_loadu_ps(p); }
+inline void vstoreu(float* p, vf v) { _mm512_storeu_ps(p, v); }
+inline vf vrcp_lo(vf x) { return _mm512_rcp14_ps(x); }  // 14-bit reciprocal estimate
 // exp on [-87, 20] (callers clamp): 2^k * p(r), |r| <= ln2 / 2, Cephes' degree-6 polynomial (about 1 ulp).
 inline __m512 exp_v(__m512 x) {
   x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(20.0f));
@@ -171,6 +193,99 @@ inline __m512 drop_v(const Dropout& d, uint64_t c, __m512 v) {
   const __mmask16 keep = _mm512_cmpge_epu32_mask(h, _mm512_set1_epi32(static_cast<int>(d.thresh)));
   return _mm512_maskz_mul_ps(keep, v, _mm512_set1_ps(d.scale));
 }
+#elif TDMPC2_VEC == 256
+constexpr int64_t W = 8;
+using vf = __m256;
+inline vf vset(float x) { return _mm256_set1_ps(x); }
+inline vf vzero() { return _mm256_setzero_ps(); }
+inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
+inline vf vsub(vf a, vf b) { return _mm256_sub_ps(a, b); }
+inline vf vmul(vf a, vf b) { return _mm256_mul_ps(a, b); }
+inline vf vfma(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
+inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
+inline vf vloadu(const float* p) { return _mm256_loadu_ps(p); }
+inline void vstoreu(float* p, vf v) { _mm256_storeu_ps(p, v); }
+inline vf vrcp_lo(vf x) { return _mm256_rcp_ps(x); }  // 12-bit reciprocal estimate (still < bf16's 2^-8 / 8)
+// p * 2^k for integral k in [-126, 29] (the callers' clamp): the exponent bits built directly (AVX2 has no scalef).
+inline vf scale2(vf p, vf k) {
+  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+}
+inline vf round_v(vf x) { return _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC); }
+// The same polynomials as the AVX-512 exp_v / exp_bf16_v.
+inline vf exp_v(vf x) {
+  x = _mm256_min_ps(_mm256_max_ps(x, vset(-87.0f)), vset(20.0f));
+  const vf k = round_v(vmul(x, vset(1.44269504088896341f)));
+  vf r = _mm256_fnmadd_ps(k, vset(0.693359375f), x);
+  r = _mm256_fnmadd_ps(k, vset(-2.12194440e-4f), r);
+  vf p = vset(1.9875691500e-4f);
+  p = vfma(p, r, vset(1.3981999507e-3f));
+  p = vfma(p, r, vset(8.3334519073e-3f));
+  p = vfma(p, r, vset(4.1665795894e-2f));
+  p = vfma(p, r, vset(1.6666665459e-1f));
+  p = vfma(p, r, vset(5.0000001201e-1f));
+  p = vfma(p, vmul(r, r), vadd(r, vset(1.0f)));
+  return scale2(p, k);
+}
+inline vf exp_bf16_v(vf x) {
+  x = _mm256_min_ps(_mm256_max_ps(x, vset(-87.0f)), vset(20.0f));
+  const vf k = round_v(vmul(x, vset(1.44269504088896341f)));
+  const vf r = _mm256_fnmadd_ps(k, vset(0.693147180559945f), x);
+  vf p = vset(1.0f / 24.0f);
+  p = vfma(p, r, vset(1.0f / 6.0f));
+  p = vfma(p, r, vset(0.5f));
+  p = vfma(p, r, vset(1.0f));
+  p = vfma(p, r, vset(1.0f));
+  return scale2(p, k);
+}
+inline vf rcp_v(vf x) {
+  const vf r = _mm256_rcp_ps(x);
+  return vmul(r, _mm256_fnmadd_ps(x, r, vset(2.0f)));
+}
+inline vf load_v(const float* p) { return _mm256_loadu_ps(p); }
+inline vf load_v(const at::BFloat16* p) {
+  const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(p));
+  return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(v), 16));
+}
+inline void store_v(float* p, vf v) { _mm256_storeu_ps(p, v); }
+inline void store_v(at::BFloat16* p, vf v) {
+  // Round to nearest even (as torch's float -> bfloat16 conversion); NaN stays NaN.
+  const __m256i u = _mm256_castps_si256(v);
+  const __m256i lsb = _mm256_and_si256(_mm256_srli_epi32(u, 16), _mm256_set1_epi32(1));
+  __m256i r = _mm256_add_epi32(u, _mm256_add_epi32(lsb, _mm256_set1_epi32(0x7fff)));
+  const __m256i nan = _mm256_castps_si256(_mm256_cmp_ps(v, v, _CMP_UNORD_Q));
+  r = _mm256_srli_epi32(_mm256_blendv_epi8(r, _mm256_set1_epi32(0x7fc00000), nan), 16);
+  // Pack the eight 16-bit values (packus works per 128-bit lane; the permute joins the two halves).
+  const __m256i packed = _mm256_permute4x64_epi64(_mm256_packus_epi32(r, r), 0x08);
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(p), _mm256_castsi256_si128(packed));
+}
+inline float hsum(vf v) {
+  __m128 x = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  x = _mm_hadd_ps(x, x);
+  return _mm_cvtss_f32(_mm_hadd_ps(x, x));
+}
+inline __m256i hash32_v(__m256i x) {
+  x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
+  x = _mm256_mullo_epi32(x, _mm256_set1_epi32(0x7feb352d));
+  x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 15));
+  x = _mm256_mullo_epi32(x, _mm256_set1_epi32(static_cast<int>(0x846ca68bU)));
+  return _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
+}
+// Unsigned a >= b per lane (all ones / zero); AVX2 has no unsigned compare.
+inline __m256i ge_epu32(__m256i a, __m256i b) { return _mm256_cmpeq_epi32(_mm256_max_epu32(a, b), a); }
+// x * mask * scale for the 8 elements with flat indices c .. c + 7 (same bits as mask_bits).
+inline vf drop_v(const Dropout& d, uint64_t c, vf v) {
+  const __m256i lo = _mm256_set1_epi32(static_cast<int>(static_cast<uint32_t>(c)));
+  const __m256i idx = _mm256_add_epi32(lo, _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  // The high word of c + lane: lanes past a 2^32 boundary carry (idx wrapped below the start).
+  const __m256i carry = _mm256_andnot_si256(ge_epu32(idx, lo), _mm256_set1_epi32(1));
+  const __m256i hi = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(static_cast<uint32_t>(c >> 32))), carry);
+  const __m256i k1 = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(d.k1)),
+                                      _mm256_mullo_epi32(hi, _mm256_set1_epi32(static_cast<int>(0x9e3779b9U))));
+  const __m256i h = hash32_v(_mm256_xor_si256(hash32_v(_mm256_xor_si256(idx, _mm256_set1_epi32(static_cast<int>(d.k0)))), k1));
+  const __m256i keep = ge_epu32(h, _mm256_set1_epi32(static_cast<int>(d.thresh)));
+  return _mm256_and_ps(_mm256_castsi256_ps(keep), vmul(v, vset(d.scale)));
+}
 #else
 constexpr int64_t W = 0;  // no vector path: the scalar loops below do all elements (gcc vectorises some)
 #endif
@@ -182,13 +297,13 @@ inline void row_stats(const T* x, int64_t D, float& mean, float& rstd) {
   const float k = to_f(x[0]);
   int64_t j = 0;
   float s = 0.0f, ss = 0.0f;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vk = _mm512_set1_ps(k);
-  __m512 a = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+#if TDMPC2_VEC
+  const vf vk = vset(k);
+  vf a = vzero(), a2 = vzero();
   for (; j + W <= D; j += W) {
-    const __m512 d = _mm512_sub_ps(load_v(x + j), vk);
-    a = _mm512_add_ps(a, d);
-    a2 = _mm512_fmadd_ps(d, d, a2);
+    const vf d = vsub(load_v(x + j), vk);
+    a = vadd(a, d);
+    a2 = vfma(d, d, a2);
   }
   s = hsum(a);
   ss = hsum(a2);
@@ -209,10 +324,10 @@ inline void row_stats(const T* x, int64_t D, float& mean, float& rstd) {
 template <typename T>
 inline void stage_row(const Dropout& d, const T* xr, const float* xb, uint64_t c0, int64_t D, float* out) {
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC
   for (; j + W <= D; j += W) {
-    __m512 v = load_v(xr + j);
-    if (xb != nullptr) v = _mm512_add_ps(v, _mm512_loadu_ps(xb + j));
+    vf v = load_v(xr + j);
+    if (xb != nullptr) v = vadd(v, vloadu(xb + j));
     store_v(out + j, d.on ? drop_v(d, c0 + j, v) : v);
   }
 #endif
@@ -236,21 +351,21 @@ inline void forward_row(const TI* xr, TO* yr, const float* wg, const float* bg, 
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd), two = _mm512_set1_ps(2.0f);
+#if TDMPC2_VEC
+  const vf vm = vset(mean), vr = vset(rstd), two = vset(2.0f);
   for (; j + W <= D; j += W) {
-    const __m512 xh = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
-    const __m512 v = _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j));
+    const vf xh = vmul(vsub(load_v(xr + j), vm), vr);
+    const vf v = vfma(xh, load_v(wg + j), load_v(bg + j));
     if constexpr (std::is_same_v<TO, at::BFloat16>) {
       // Rounded to bfloat16 next: the short exp and the bare 14-bit reciprocal (errors ~1e-4 against a spacing of
       // 2^-8; the float32 path below stays within about 1 ulp of torch).
-      const __m512 e = exp_bf16_v(v);
-      const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-      store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), _mm512_rcp14_ps(_mm512_add_ps(n, two))));
+      const vf e = exp_bf16_v(v);
+      const vf n = vmul(e, vadd(e, two));
+      store_v(yr + j, vmul(vmul(v, n), vrcp_lo(vadd(n, two))));
     } else {
-      const __m512 e = exp_v(v);
-      const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-      store_v(yr + j, _mm512_mul_ps(_mm512_mul_ps(v, n), rcp_v(_mm512_add_ps(n, two))));
+      const vf e = exp_v(v);
+      const vf n = vmul(e, vadd(e, two));
+      store_v(yr + j, vmul(vmul(v, n), rcp_v(vadd(n, two))));
     }
   }
 #endif
@@ -269,13 +384,13 @@ inline void layer_norm_input_grad(const float* xh, const float* dxh, const RowGr
                                   float* gxb) {
   const float m1 = g.s1 / static_cast<float>(D), m2 = g.s2 / static_cast<float>(D), rstd = g.rstd;
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vm1 = _mm512_set1_ps(m1), vm2 = _mm512_set1_ps(m2), vr = _mm512_set1_ps(rstd);
+#if TDMPC2_VEC
+  const vf vm1 = vset(m1), vm2 = vset(m2), vr = vset(rstd);
   for (; j + W <= D; j += W) {
-    const __m512 d = _mm512_sub_ps(_mm512_sub_ps(load_v(dxh + j), vm1), _mm512_mul_ps(load_v(xh + j), vm2));
-    const __m512 v = _mm512_mul_ps(d, vr);
+    const vf d = vsub(vsub(load_v(dxh + j), vm1), vmul(load_v(xh + j), vm2));
+    const vf v = vmul(d, vr);
     store_v(out + j, v);
-    if (gxb != nullptr) _mm512_storeu_ps(gxb + j, _mm512_add_ps(_mm512_loadu_ps(gxb + j), v));
+    if (gxb != nullptr) vstoreu(gxb + j, vadd(vloadu(gxb + j), v));
   }
 #endif
   for (; j < D; ++j) {
@@ -293,27 +408,27 @@ inline RowGrad backward_row(const TI* xr, const TG* gr, const float* wg, const f
   row_stats(xr, D, mean, rstd);
   float s1 = 0.0f, s2 = 0.0f;  // sums of dxhat and dxhat * xhat over the row
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd);
-  const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f), four = _mm512_set1_ps(4.0f);
-  __m512 a1 = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+#if TDMPC2_VEC
+  const vf vm = vset(mean), vr = vset(rstd);
+  const vf one = vset(1.0f), two = vset(2.0f), four = vset(4.0f);
+  vf a1 = vzero(), a2 = vzero();
   for (; j + W <= D; j += W) {
-    const __m512 xhat = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
-    const __m512 wv = load_v(wg + j);
-    const __m512 v = _mm512_fmadd_ps(xhat, wv, load_v(bg + j));
+    const vf xhat = vmul(vsub(load_v(xr + j), vm), vr);
+    const vf wv = load_v(wg + j);
+    const vf v = vfma(xhat, wv, load_v(bg + j));
     // A bfloat16 gradient carries 2^-9 relative rounding already: the short exp and bare reciprocal suffice.
     constexpr bool lo = std::is_same_v<TG, at::BFloat16>;
-    const __m512 e = lo ? exp_bf16_v(v) : exp_v(v);
-    const __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, two));
-    const __m512 q = lo ? _mm512_rcp14_ps(_mm512_add_ps(n, two)) : rcp_v(_mm512_add_ps(n, two));
-    const __m512 t = _mm512_mul_ps(_mm512_mul_ps(four, v), _mm512_mul_ps(e, _mm512_add_ps(e, one)));
-    const __m512 dm = _mm512_fmadd_ps(t, _mm512_mul_ps(q, q), _mm512_mul_ps(n, q));
-    const __m512 dv = _mm512_mul_ps(load_v(gr + j), dm);
-    store_v(gwg + j, _mm512_fmadd_ps(dv, xhat, load_v(gwg + j)));
-    store_v(gbg + j, _mm512_add_ps(dv, load_v(gbg + j)));
-    const __m512 d = _mm512_mul_ps(dv, wv);
-    a1 = _mm512_add_ps(a1, d);
-    a2 = _mm512_fmadd_ps(d, xhat, a2);
+    const vf e = lo ? exp_bf16_v(v) : exp_v(v);
+    const vf n = vmul(e, vadd(e, two));
+    const vf q = lo ? vrcp_lo(vadd(n, two)) : rcp_v(vadd(n, two));
+    const vf t = vmul(vmul(four, v), vmul(e, vadd(e, one)));
+    const vf dm = vfma(t, vmul(q, q), vmul(n, q));
+    const vf dv = vmul(load_v(gr + j), dm);
+    store_v(gwg + j, vfma(dv, xhat, load_v(gwg + j)));
+    store_v(gbg + j, vadd(dv, load_v(gbg + j)));
+    const vf d = vmul(dv, wv);
+    a1 = vadd(a1, d);
+    a2 = vfma(d, xhat, a2);
     store_v(xh + j, xhat);
     store_v(dxh + j, d);
   }
@@ -335,7 +450,7 @@ inline RowGrad backward_row(const TI* xr, const TG* gr, const float* wg, const f
 }
 
 // ---- LayerNorm + affine + SimNorm (the latent outputs of the encoder and the dynamics) ----
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC == 512
 // Max / sum over each aligned group of 8 lanes, broadcast to the group's lanes (SimNorm's default group size).
 inline __m512 group8_max(__m512 v) {
   v = _mm512_max_ps(v, _mm512_permute_ps(v, 0xB1));           // swap neighbours
@@ -347,17 +462,29 @@ inline __m512 group8_sum(__m512 v) {
   v = _mm512_add_ps(v, _mm512_permute_ps(v, 0x4E));
   return _mm512_add_ps(v, _mm512_shuffle_f32x4(v, v, 0xB1));
 }
+#elif TDMPC2_VEC == 256
+// The 8 lanes are one group: reductions over the whole vector.
+inline __m256 group8_max(__m256 v) {
+  v = _mm256_max_ps(v, _mm256_permute_ps(v, 0xB1));
+  v = _mm256_max_ps(v, _mm256_permute_ps(v, 0x4E));
+  return _mm256_max_ps(v, _mm256_permute2f128_ps(v, v, 0x01));  // swap the 128-bit halves
+}
+inline __m256 group8_sum(__m256 v) {
+  v = _mm256_add_ps(v, _mm256_permute_ps(v, 0xB1));
+  v = _mm256_add_ps(v, _mm256_permute_ps(v, 0x4E));
+  return _mm256_add_ps(v, _mm256_permute2f128_ps(v, v, 0x01));
+}
 #endif
 
 // In place: softmax within consecutive groups of `group` elements of v (D a multiple of group).
 inline void softmax_groups(float* v, int64_t D, int64_t group) {
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC
   if (group == 8) {
     for (; j + W <= D; j += W) {
-      const __m512 x = _mm512_loadu_ps(v + j);
-      const __m512 e = exp_v(_mm512_sub_ps(x, group8_max(x)));
-      _mm512_storeu_ps(v + j, _mm512_mul_ps(e, rcp_v(group8_sum(e))));
+      const vf x = vloadu(v + j);
+      const vf e = exp_v(vsub(x, group8_max(x)));
+      vstoreu(v + j, vmul(e, rcp_v(group8_sum(e))));
     }
   }
 #endif
@@ -376,11 +503,11 @@ inline void simnorm_forward_row(const TI* xr, float* yr, const float* wg, const 
   float mean, rstd;
   row_stats(xr, D, mean, rstd);
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
-  const __m512 vm = _mm512_set1_ps(mean), vr = _mm512_set1_ps(rstd);
+#if TDMPC2_VEC
+  const vf vm = vset(mean), vr = vset(rstd);
   for (; j + W <= D; j += W) {
-    const __m512 xh = _mm512_mul_ps(_mm512_sub_ps(load_v(xr + j), vm), vr);
-    _mm512_storeu_ps(yr + j, _mm512_fmadd_ps(xh, load_v(wg + j), load_v(bg + j)));
+    const vf xh = vmul(vsub(load_v(xr + j), vm), vr);
+    vstoreu(yr + j, vfma(xh, load_v(wg + j), load_v(bg + j)));
   }
 #endif
   for (; j < D; ++j) yr[j] = (to_f(xr[j]) - mean) * rstd * wg[j] + bg[j];
@@ -401,18 +528,18 @@ inline RowGrad simnorm_backward_row(const TI* xr, const float* gr, const float* 
   softmax_groups(dxh, D, group);  // dxh = s
   float s1 = 0.0f, s2 = 0.0f;
   int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC
   if (group == 8) {
-    __m512 a1 = _mm512_setzero_ps(), a2 = _mm512_setzero_ps();
+    vf a1 = vzero(), a2 = vzero();
     for (; j + W <= D; j += W) {
-      const __m512 s = _mm512_loadu_ps(dxh + j), g = _mm512_loadu_ps(gr + j), xhat = _mm512_loadu_ps(xh + j);
-      const __m512 dv = _mm512_mul_ps(s, _mm512_sub_ps(g, group8_sum(_mm512_mul_ps(g, s))));
-      _mm512_storeu_ps(gwg + j, _mm512_fmadd_ps(dv, xhat, _mm512_loadu_ps(gwg + j)));
-      _mm512_storeu_ps(gbg + j, _mm512_add_ps(dv, _mm512_loadu_ps(gbg + j)));
-      const __m512 d = _mm512_mul_ps(dv, _mm512_loadu_ps(wg + j));
-      a1 = _mm512_add_ps(a1, d);
-      a2 = _mm512_fmadd_ps(d, xhat, a2);
-      _mm512_storeu_ps(dxh + j, d);
+      const vf s = vloadu(dxh + j), g = vloadu(gr + j), xhat = vloadu(xh + j);
+      const vf dv = vmul(s, vsub(g, group8_sum(vmul(g, s))));
+      vstoreu(gwg + j, vfma(dv, xhat, vloadu(gwg + j)));
+      vstoreu(gbg + j, vadd(dv, vloadu(gbg + j)));
+      const vf d = vmul(dv, vloadu(wg + j));
+      a1 = vadd(a1, d);
+      a2 = vfma(d, xhat, a2);
+      vstoreu(dxh + j, d);
     }
     s1 = hsum(a1);
     s2 = hsum(a2);
@@ -525,11 +652,11 @@ void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, 
       layer_norm_input_grad(xh, dxh, rg, D, dxh, static_cast<float*>(nullptr));
       stage_row(drop, static_cast<const float*>(dxh), nullptr, c0, D, dxh);  // the same mask and scale
       int64_t j = 0;
-#if defined(__AVX512F__) && defined(__AVX512BW__)
+#if TDMPC2_VEC
       for (; j + W <= D; j += W) {
-        const __m512 v = load_v(dxh + j);
+        const vf v = load_v(dxh + j);
         store_v(gxr + j, v);
-        if (gxbg != nullptr) store_v(gxbg + j, _mm512_add_ps(load_v(gxbg + j), v));
+        if (gxbg != nullptr) store_v(gxbg + j, vadd(load_v(gxbg + j), v));
       }
 #endif
       for (; j < D; ++j) {
