@@ -102,61 +102,38 @@ inline float dmish_s(float v) {
   return n * q + 4.0f * v * e * (e + 1.0f) * q * q;
 }
 
+// Element-wise wrappers the row functions below are written in, one per instruction, for either vector width
+// (the intrinsics share their names after the _mm512 / _mm256 prefix). vfnma(a, b, c) = c - a * b.
+#define TDMPC2_WRAPPERS(P)                                                   \
+  inline vf vset(float x) { return P##_set1_ps(x); }                         \
+  inline vf vzero() { return P##_setzero_ps(); }                             \
+  inline vf vadd(vf a, vf b) { return P##_add_ps(a, b); }                    \
+  inline vf vsub(vf a, vf b) { return P##_sub_ps(a, b); }                    \
+  inline vf vmul(vf a, vf b) { return P##_mul_ps(a, b); }                    \
+  inline vf vmin(vf a, vf b) { return P##_min_ps(a, b); }                    \
+  inline vf vmax(vf a, vf b) { return P##_max_ps(a, b); }                    \
+  inline vf vfma(vf a, vf b, vf c) { return P##_fmadd_ps(a, b, c); }         \
+  inline vf vfnma(vf a, vf b, vf c) { return P##_fnmadd_ps(a, b, c); }       \
+  inline vf vloadu(const float* p) { return P##_loadu_ps(p); }               \
+  inline void vstoreu(float* p, vf v) { P##_storeu_ps(p, v); }
+
+// lowbias32 on each lane (hash32 above, vectorised).
+#define TDMPC2_HASH32_V                                          \
+  inline vi hash32_v(vi x) {                                     \
+    return ixor_shr(imul(ixor_shr(imul(ixor_shr(x, 16), 0x7feb352dU), 15), 0x846ca68bU), 16); \
+  }
+
 #if TDMPC2_VEC == 512
 constexpr int64_t W = 16;
-// Element-wise wrappers the row functions below are written in (one per instruction; the same names for AVX2).
 using vf = __m512;
-inline vf vset(float x) { return _mm512_set1_ps(x); }
-inline vf vzero() { return _mm512_setzero_ps(); }
-inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
-inline vf vsub(vf a, vf b) { return _mm512_sub_ps(a, b); }
-inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
-inline vf vfma(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }
-inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }
-inline vf vloadu(const float* p) { return _mm512_loadu_ps(p); }
-inline void vstoreu(float* p, vf v) { _mm512_storeu_ps(p, v); }
+TDMPC2_WRAPPERS(_mm512)
 inline vf vrcp_lo(vf x) { return _mm512_rcp14_ps(x); }  // 14-bit reciprocal estimate
-// exp on [-87, 20] (callers clamp): 2^k * p(r), |r| <= ln2 / 2, Cephes' degree-6 polynomial (about 1 ulp).
-inline __m512 exp_v(__m512 x) {
-  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(20.0f));
-  const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693359375f), x);
-  r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-2.12194440e-4f), r);
-  __m512 p = _mm512_set1_ps(1.9875691500e-4f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
-  p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
-  return _mm512_scalef_ps(p, k);
-}
-// exp to about 4e-5 relative error (degree-4 Taylor polynomial, one-constant range reduction): for bfloat16
-// outputs, whose spacing is 2^-8, at two thirds of exp_v's instructions.
-inline __m512 exp_bf16_v(__m512 x) {
-  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(20.0f));
-  const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  const __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693147180559945f), x);
-  __m512 p = _mm512_set1_ps(1.0f / 24.0f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  return _mm512_scalef_ps(p, k);
-}
-// 1 / x from the 14-bit estimate and one Newton step (~1 ulp away from a division, at a fraction of its cost).
-inline __m512 rcp_v(__m512 x) {
-  const __m512 r = _mm512_rcp14_ps(x);
-  return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.0f)));
-}
-inline __m512 load_v(const float* p) { return _mm512_loadu_ps(p); }
+inline vf vround(vf x) { return _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC); }
+inline vf vscale2(vf p, vf k) { return _mm512_scalef_ps(p, k); }  // p * 2^k
 inline __m512 load_v(const at::BFloat16* p) {
   const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p));
   return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
 }
-inline void store_v(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
 inline void store_v(at::BFloat16* p, __m512 v) {
 #if defined(__AVX512BF16__)
   // One instruction (round to nearest even, as torch's conversion).
@@ -172,13 +149,10 @@ inline void store_v(at::BFloat16* p, __m512 v) {
 #endif
 }
 inline float hsum(__m512 v) { return _mm512_reduce_add_ps(v); }
-inline __m512i hash32_v(__m512i x) {
-  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
-  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(0x7feb352d));
-  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 15));
-  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(static_cast<int>(0x846ca68bU)));
-  return _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
-}
+using vi = __m512i;
+inline vi ixor_shr(vi x, int n) { return _mm512_xor_si512(x, _mm512_srli_epi32(x, n)); }  // x ^ (x >> n)
+inline vi imul(vi x, uint32_t m) { return _mm512_mullo_epi32(x, _mm512_set1_epi32(static_cast<int>(m))); }
+TDMPC2_HASH32_V
 // x * mask * scale for the 16 elements with flat indices c .. c + 15 (same bits as mask_bits).
 inline __m512 drop_v(const Dropout& d, uint64_t c, __m512 v) {
   const __m512i idx = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(static_cast<uint32_t>(c))),
@@ -196,58 +170,18 @@ inline __m512 drop_v(const Dropout& d, uint64_t c, __m512 v) {
 #elif TDMPC2_VEC == 256
 constexpr int64_t W = 8;
 using vf = __m256;
-inline vf vset(float x) { return _mm256_set1_ps(x); }
-inline vf vzero() { return _mm256_setzero_ps(); }
-inline vf vadd(vf a, vf b) { return _mm256_add_ps(a, b); }
-inline vf vsub(vf a, vf b) { return _mm256_sub_ps(a, b); }
-inline vf vmul(vf a, vf b) { return _mm256_mul_ps(a, b); }
-inline vf vfma(vf a, vf b, vf c) { return _mm256_fmadd_ps(a, b, c); }
-inline vf vmax(vf a, vf b) { return _mm256_max_ps(a, b); }
-inline vf vloadu(const float* p) { return _mm256_loadu_ps(p); }
-inline void vstoreu(float* p, vf v) { _mm256_storeu_ps(p, v); }
+TDMPC2_WRAPPERS(_mm256)
 inline vf vrcp_lo(vf x) { return _mm256_rcp_ps(x); }  // 12-bit reciprocal estimate (still < bf16's 2^-8 / 8)
-// p * 2^k for integral k in [-126, 29] (the callers' clamp): the exponent bits built directly (AVX2 has no scalef).
-inline vf scale2(vf p, vf k) {
+inline vf vround(vf x) { return _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC); }
+// p * 2^k for integral k in [-126, 29] (exp's clamp): the exponent bits built directly (AVX2 has no scalef).
+inline vf vscale2(vf p, vf k) {
   const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
   return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
 }
-inline vf round_v(vf x) { return _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC); }
-// The same polynomials as the AVX-512 exp_v / exp_bf16_v.
-inline vf exp_v(vf x) {
-  x = _mm256_min_ps(_mm256_max_ps(x, vset(-87.0f)), vset(20.0f));
-  const vf k = round_v(vmul(x, vset(1.44269504088896341f)));
-  vf r = _mm256_fnmadd_ps(k, vset(0.693359375f), x);
-  r = _mm256_fnmadd_ps(k, vset(-2.12194440e-4f), r);
-  vf p = vset(1.9875691500e-4f);
-  p = vfma(p, r, vset(1.3981999507e-3f));
-  p = vfma(p, r, vset(8.3334519073e-3f));
-  p = vfma(p, r, vset(4.1665795894e-2f));
-  p = vfma(p, r, vset(1.6666665459e-1f));
-  p = vfma(p, r, vset(5.0000001201e-1f));
-  p = vfma(p, vmul(r, r), vadd(r, vset(1.0f)));
-  return scale2(p, k);
-}
-inline vf exp_bf16_v(vf x) {
-  x = _mm256_min_ps(_mm256_max_ps(x, vset(-87.0f)), vset(20.0f));
-  const vf k = round_v(vmul(x, vset(1.44269504088896341f)));
-  const vf r = _mm256_fnmadd_ps(k, vset(0.693147180559945f), x);
-  vf p = vset(1.0f / 24.0f);
-  p = vfma(p, r, vset(1.0f / 6.0f));
-  p = vfma(p, r, vset(0.5f));
-  p = vfma(p, r, vset(1.0f));
-  p = vfma(p, r, vset(1.0f));
-  return scale2(p, k);
-}
-inline vf rcp_v(vf x) {
-  const vf r = _mm256_rcp_ps(x);
-  return vmul(r, _mm256_fnmadd_ps(x, r, vset(2.0f)));
-}
-inline vf load_v(const float* p) { return _mm256_loadu_ps(p); }
 inline vf load_v(const at::BFloat16* p) {
   const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(p));
   return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(v), 16));
 }
-inline void store_v(float* p, vf v) { _mm256_storeu_ps(p, v); }
 inline void store_v(at::BFloat16* p, vf v) {
   // Round to nearest even (as torch's float -> bfloat16 conversion); NaN stays NaN.
   const __m256i u = _mm256_castps_si256(v);
@@ -264,13 +198,10 @@ inline float hsum(vf v) {
   x = _mm_hadd_ps(x, x);
   return _mm_cvtss_f32(_mm_hadd_ps(x, x));
 }
-inline __m256i hash32_v(__m256i x) {
-  x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
-  x = _mm256_mullo_epi32(x, _mm256_set1_epi32(0x7feb352d));
-  x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 15));
-  x = _mm256_mullo_epi32(x, _mm256_set1_epi32(static_cast<int>(0x846ca68bU)));
-  return _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
-}
+using vi = __m256i;
+inline vi ixor_shr(vi x, int n) { return _mm256_xor_si256(x, _mm256_srli_epi32(x, n)); }  // x ^ (x >> n)
+inline vi imul(vi x, uint32_t m) { return _mm256_mullo_epi32(x, _mm256_set1_epi32(static_cast<int>(m))); }
+TDMPC2_HASH32_V
 // Unsigned a >= b per lane (all ones / zero); AVX2 has no unsigned compare.
 inline __m256i ge_epu32(__m256i a, __m256i b) { return _mm256_cmpeq_epi32(_mm256_max_epu32(a, b), a); }
 // x * mask * scale for the 8 elements with flat indices c .. c + 7 (same bits as mask_bits).
@@ -285,6 +216,46 @@ inline vf drop_v(const Dropout& d, uint64_t c, vf v) {
   const __m256i h = hash32_v(_mm256_xor_si256(hash32_v(_mm256_xor_si256(idx, _mm256_set1_epi32(static_cast<int>(d.k0)))), k1));
   const __m256i keep = ge_epu32(h, _mm256_set1_epi32(static_cast<int>(d.thresh)));
   return _mm256_and_ps(_mm256_castsi256_ps(keep), vmul(v, vset(d.scale)));
+}
+#endif
+
+#if TDMPC2_VEC
+// load_v / store_v: float32 or bfloat16 memory <-> a float32 vector (the bf16 ones are per ISA above).
+inline vf load_v(const float* p) { return vloadu(p); }
+inline void store_v(float* p, vf v) { vstoreu(p, v); }
+
+// exp on [-87, 20] (clamped here): 2^k * p(r), |r| <= ln2 / 2, Cephes' degree-6 polynomial (about 1 ulp).
+inline vf exp_v(vf x) {
+  x = vmin(vmax(x, vset(-87.0f)), vset(20.0f));
+  const vf k = vround(vmul(x, vset(1.44269504088896341f)));
+  vf r = vfnma(k, vset(0.693359375f), x);
+  r = vfnma(k, vset(-2.12194440e-4f), r);
+  vf p = vset(1.9875691500e-4f);
+  p = vfma(p, r, vset(1.3981999507e-3f));
+  p = vfma(p, r, vset(8.3334519073e-3f));
+  p = vfma(p, r, vset(4.1665795894e-2f));
+  p = vfma(p, r, vset(1.6666665459e-1f));
+  p = vfma(p, r, vset(5.0000001201e-1f));
+  p = vfma(p, vmul(r, r), vadd(r, vset(1.0f)));
+  return vscale2(p, k);
+}
+// exp to about 4e-5 relative error (degree-4 Taylor polynomial, one-constant range reduction): for bfloat16
+// outputs, whose spacing is 2^-8, at two thirds of exp_v's instructions.
+inline vf exp_bf16_v(vf x) {
+  x = vmin(vmax(x, vset(-87.0f)), vset(20.0f));
+  const vf k = vround(vmul(x, vset(1.44269504088896341f)));
+  const vf r = vfnma(k, vset(0.693147180559945f), x);
+  vf p = vset(1.0f / 24.0f);
+  p = vfma(p, r, vset(1.0f / 6.0f));
+  p = vfma(p, r, vset(0.5f));
+  p = vfma(p, r, vset(1.0f));
+  p = vfma(p, r, vset(1.0f));
+  return vscale2(p, k);
+}
+// 1 / x from the reciprocal estimate and one Newton step (~1 ulp away from a division, at a fraction of its cost).
+inline vf rcp_v(vf x) {
+  const vf r = vrcp_lo(x);
+  return vmul(r, vfnma(x, r, vset(2.0f)));
 }
 #else
 constexpr int64_t W = 0;  // no vector path: the scalar loops below do all elements (gcc vectorises some)
