@@ -75,21 +75,17 @@ class NormedLinear(nn.Linear):
         self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if isinstance(self.act, Mish) and use_fused_kernel(x, self.fused):
+        mish_act = isinstance(self.act, Mish)
+        # SimNorm layers have no dropout (only the first Q layer does); the SimNorm kernel has none.
+        if (mish_act or (isinstance(self.act, SimNorm) and self.dropout is None)) and use_fused_kernel(x, self.fused):
             # The Linear's bias is added inside the kernel: a plain matmul, no separate bias pass.
             h = F.linear(x, self.weight)
-            p = self.dropout.p if self.dropout is not None and self.training else 0.0
-            y = kernels.ln_mish(
-                h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), dropout=p,
-                x_bias=self.bias.view(1, -1),
-            )
-            return y.view(h.shape)
-        if isinstance(self.act, SimNorm) and self.dropout is None and use_fused_kernel(x, self.fused):
-            h = F.linear(x, self.weight)
-            y = kernels.ln_simnorm(
-                h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1), self.act.dim,
-                x_bias=self.bias.view(1, -1),
-            )
+            args = (h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1))
+            if mish_act:
+                p = self.dropout.p if self.dropout is not None and self.training else 0.0
+                y = kernels.ln_mish(*args, dropout=p, x_bias=self.bias.view(1, -1))
+            else:
+                y = kernels.ln_simnorm(*args, self.act.dim, x_bias=self.bias.view(1, -1))
             return y.view(h.shape)
         x = super().forward(x)
         if self.dropout is not None:

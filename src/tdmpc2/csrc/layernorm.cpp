@@ -43,8 +43,8 @@
 #endif
 
 #include <algorithm>
-#include <type_traits>
 #include <cmath>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -85,7 +85,7 @@ Dropout make_dropout(double p, const c10::optional<at::Tensor>& seed) {
   return d;
 }
 
-// ---- per-element helpers (scalar; the AVX-512 path below has vector twins) ----
+// ---- per-element helpers (scalar; the vector path below has twins) ----
 inline float to_f(float v) { return v; }
 inline float to_f(at::BFloat16 v) { return static_cast<float>(v); }
 template <typename T> inline T from_f(float v) { return static_cast<T>(v); }
@@ -570,9 +570,9 @@ void forward_impl(const at::Tensor& x, const float* xbp, const at::Tensor& w, co
     for (int64_t i = begin; i < end; ++i) {
       const int64_t grp = i / R;
       const T* xr = xp + grp * sg + (i % R) * sr;
+      const uint64_t c0 = static_cast<uint64_t>(i * D);
       if (stage) {
-        stage_row(drop, xr, xbp != nullptr ? xbp + grp * D : nullptr, static_cast<uint64_t>(i * D), D, buf.data());
-        rows.forward(static_cast<const float*>(buf.data()), yp + i * D, wp + grp * D, bp + grp * D, D);
+        rows.forward(xs_stage(drop, xr, xbp, grp, c0, D, buf.data()), yp + i * D, wp + grp * D, bp + grp * D, D);
       } else {
         rows.forward(xr, yp + i * D, wp + grp * D, bp + grp * D, D);
       }
@@ -611,8 +611,7 @@ void backward_impl(const at::Tensor& gy, const at::Tensor& x, const float* xbp, 
       const T* xr = xp + grp * sg + r * sr;
       const TG* gr = gyp + grp * gsg + r * gsr;
       const uint64_t c0 = static_cast<uint64_t>(i * D);
-      const RowGrad rg = stage ? rows.backward(static_cast<const float*>(xs_stage(drop, xr, xbp, grp, c0, D, xs)),
-                                               gr, wg, bg, gwg, gbg, xh, dxh, D)
+      const RowGrad rg = stage ? rows.backward(xs_stage(drop, xr, xbp, grp, c0, D, xs), gr, wg, bg, gwg, gbg, xh, dxh, D)
                                : rows.backward(xr, gr, wg, bg, gwg, gbg, xh, dxh, D);
       T* gxr = gxp + i * D;
       float* gxbg = gxbp != nullptr ? gxbp + (tid * G + grp) * D : nullptr;
@@ -656,19 +655,15 @@ const float* check_x_bias(const c10::optional<at::Tensor>& xb, const at::Tensor&
   return xb->const_data_ptr<float>();
 }
 
-// The output gradient in type `dtype`, with contiguous rows.
-at::Tensor grad_rows(const at::Tensor& grad, const at::Tensor& x, at::ScalarType dtype) {
-  at::Tensor gy = grad.to(dtype);
-  if (gy.size(2) > 1 && gy.stride(2) != 1) gy = gy.contiguous();
-  TORCH_CHECK(gy.sizes() == x.sizes(), "gradient and input shapes differ");
-  return gy;
-}
-
-// Shared backward driver: dx (x's dtype), dweight, dbias and dx_bias (an empty tensor without x_bias).
-template <typename TG, typename Rows>
+// Shared backward driver: dx (x's dtype), dweight, dbias and dx_bias (an empty tensor without x_bias). The output
+// gradient is read in float32 where the op's output is float32 (float_grad: SimNorm), else in x's dtype (Mish).
+template <bool float_grad, typename Rows>
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward_common(
-    const at::Tensor& gy, const at::Tensor& x, const float* xbp, const at::Tensor& weight, const at::Tensor& bias,
+    const at::Tensor& grad, const at::Tensor& x, const float* xbp, const at::Tensor& weight, const at::Tensor& bias,
     const Dropout& drop, const Rows& rows) {
+  at::Tensor gy = grad.to(float_grad ? at::kFloat : x.scalar_type());
+  if (gy.size(2) > 1 && gy.stride(2) != 1) gy = gy.contiguous();  // rows must be contiguous
+  TORCH_CHECK(gy.sizes() == x.sizes(), "gradient and input shapes differ");
   at::Tensor gx = at::empty(x.sizes(), x.options());
   const int64_t T = at::get_num_threads();
   at::Tensor gw = at::zeros({T, weight.size(0), weight.size(1)}, weight.options());
@@ -677,11 +672,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward_common(
                                   : at::empty({0}, weight.options());
   float* gxbp = xbp != nullptr ? gxb.mutable_data_ptr<float>() : nullptr;
   if (x.scalar_type() == at::kFloat) {
-    backward_impl<float, std::conditional_t<std::is_same_v<TG, void>, float, TG>>(
-        gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
+    backward_impl<float, float>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
   } else {
-    backward_impl<at::BFloat16, std::conditional_t<std::is_same_v<TG, void>, at::BFloat16, TG>>(
-        gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
+    using TG = std::conditional_t<float_grad, float, at::BFloat16>;
+    backward_impl<at::BFloat16, TG>(gy, x, xbp, weight, bias, drop, gx, gw, gb, gxbp, rows);
   }
   return {gx, gw.sum(0), gb.sum(0), xbp != nullptr ? gxb.sum(0) : gxb};
 }
@@ -705,9 +699,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_mish_backward(
     const at::Tensor& bias, double p, const c10::optional<at::Tensor>& seed) {
   check_inputs(x, weight, bias);
   const float* xbp = check_x_bias(x_bias, weight);
-  // The gradient in x's dtype (void: "same as x").
-  return backward_common<void>(grad_rows(grad, x, x.scalar_type()), x, xbp, weight, bias, make_dropout(p, seed),
-                               MishRows{});
+  return backward_common<false>(grad, x, xbp, weight, bias, make_dropout(p, seed), MishRows{});
 }
 
 void check_group(const at::Tensor& x, int64_t group) {
@@ -735,8 +727,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> ln_simnorm_backward(
   check_inputs(x, weight, bias);
   check_group(x, group);
   const float* xbp = check_x_bias(x_bias, weight);
-  return backward_common<float>(grad_rows(grad, x, at::kFloat), x, xbp, weight, bias, Dropout{},
-                                SimNormRows{group});
+  return backward_common<true>(grad, x, xbp, weight, bias, Dropout{}, SimNormRows{group});
 }
 
 // Elements per vector of the hand-vectorised path; 0 where only the portable scalar loops were compiled.
