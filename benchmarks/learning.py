@@ -48,13 +48,111 @@ def run(args: argparse.Namespace) -> None:
     for task in args.tasks:
         for seed in args.seeds:
             work = Path(args.out) / task / str(seed)
-            # frames -> agent steps: every paper DMControl/Meta-World/ManiSkill task uses action repeat 2
-            repeat = 1 if task.startswith(("myo-", "gym/")) else 2
+            repeat = action_repeat(task)  # frames -> agent steps
             cmd = [sys.executable, "-m", "tdmpc2", "train", f"task={task}", f"seed={seed}",
                    f"steps={args.frames // repeat}", f"work_dir={work}", "resume=true", "save_buffer=true",
                    *args.overrides]
             print("$", " ".join(cmd), flush=True)
             subprocess.run(cmd, check=True)
+
+
+# The learning-parity panel: (task, model_size, obs). Each runs to 100k environment frames with the paper's
+# hyperparameters and the default (fast) numerics; PARITY_PROTOCOL evaluates with 3 episodes every 10k frames and
+# with 10 episodes (the published curves' protocol) at the final point.
+PANEL = [
+    ("cartpole-swingup", 1, "state"), ("reacher-easy", 1, "state"), ("cup-catch", 1, "state"),
+    ("finger-spin", 1, "state"), ("pendulum-swingup", 1, "state"), ("finger-turn-easy", 1, "state"),
+    ("walker-run", 1, "state"), ("walker-run", 5, "state"), ("mw-drawer-open", 1, "state"),
+    ("finger-spin", 1, "rgb"),
+]
+PARITY_FRAMES = 100_000
+PARITY_PROTOCOL = ["eval_freq=5000", "eval_episodes=3", "final_eval_episodes=10", "checkpoint_freq=2500"]
+
+
+def action_repeat(task: str) -> int:
+    """Every paper DMControl/Meta-World/ManiSkill task uses action repeat 2; MyoSuite and Gymnasium 1."""
+    return 1 if task.startswith(("myo-", "gym/")) else 2
+
+
+def parity_dir(out: Path, task: str, model_size: int, obs: str, seed: int) -> Path:
+    return out / (task + ("-rgb" if obs == "rgb" else "")) / str(model_size) / str(seed)
+
+
+def parity_command(task: str, model_size: int, obs: str, seed: int, out: Path, python: str = "python") -> list[str]:
+    """The ``tdmpc2 train`` command of one panel run (resumable: the same command continues it)."""
+    return [python, "-m", "tdmpc2", "train", f"task={task}", f"model_size={model_size}", f"obs={obs}",
+            f"seed={seed}", f"steps={PARITY_FRAMES // action_repeat(task)}", *PARITY_PROTOCOL,
+            f"work_dir={parity_dir(out, task, model_size, obs, seed)}", "resume=true", "save_buffer=true",
+            "progress=false"]
+
+
+def parse_entry(name: str) -> tuple[str, int, str]:
+    """``task[:model_size[:obs]]`` -> (task, model_size, obs); e.g. ``walker-run:5``, ``finger-spin:1:rgb``."""
+    parts = name.split(":")
+    task, model_size, obs = (parts + ["1", "state"][len(parts) - 1:])[:3]
+    return task, int(model_size), obs
+
+
+def machine_facts() -> dict:
+    """What a reader needs to compare wall times: CPU model, cores, vector extensions, torch version, date."""
+    import datetime
+    import os
+    import platform
+
+    import torch
+
+    flags: set[str] = set()
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return {"date": datetime.datetime.now().isoformat(timespec="seconds"), "cpu": model, "cores": os.cpu_count(),
+            "isa": isa, "torch": torch.__version__, "omp_threads": os.environ.get("OMP_NUM_THREADS")}
+
+
+def parity(args: argparse.Namespace) -> None:
+    """Run panel entries given as task[:model_size[:obs]], one after another (each resumable with the same command).
+    Every start or resume appends the machine's facts to ``machine.jsonl`` in the run directory."""
+    import json
+
+    for name in args.runs:
+        task, model_size, obs = parse_entry(name)
+        for seed in args.seeds:
+            cmd = parity_command(task, model_size, obs, seed, Path(args.out), sys.executable)
+            work = parity_dir(Path(args.out), task, model_size, obs, seed)
+            work.mkdir(parents=True, exist_ok=True)
+            with open(work / "machine.jsonl", "a") as f:
+                f.write(json.dumps(machine_facts()) + "\n")
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run([*cmd, *args.overrides], check=True)
+
+
+def pass_threshold(task: str, published: list[float]) -> float:
+    """A panel run passes at 0.9 x the lowest published seed (returns) or at a success rate of 0.8 (Meta-World)."""
+    return 0.8 if metric_for(task) == "success" else 0.9 * min(published)
+
+
+def verdict(task: str, ours: dict[int, float | None], published: list[float]) -> str:
+    """The pass rule of the parity panel for one (task, model size, obs).
+
+    ``ours``: {seed: value at 100k frames, or None while the run has not got there}. Seed 1 passes on its own;
+    where it fails, the task passes if the mean of seeds 1 and 2 does. Returns ``pass``, ``fail``, or
+    ``pending`` (seed 1 not finished, or seed 1 failed and seed 2 not finished)."""
+    threshold = pass_threshold(task, published)
+    first, second = ours.get(1), ours.get(2)
+    if first is None:
+        return "pending"
+    if first >= threshold:
+        return "pass"
+    if second is None:
+        return "pending"
+    return "pass" if (first + second) / 2 >= threshold else "fail"
 
 
 SUCCESS_PREFIXES = ("mw-", "myo-", "pick-", "stack-", "lift-", "turn-")
@@ -123,6 +221,191 @@ def report(args: argparse.Namespace) -> None:
         _plot(task, metric, curves, out / f"{task.replace('/', '_')}.png")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def read_eval(path: Path, metric: str) -> dict[int, tuple[float, int | None]]:
+    """{frames: (value, evaluation episodes)} from one run's eval.csv (episodes None where not logged)."""
+    out = {}
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            episodes = r.get("eval_episodes")
+            out[int(float(r["step"]))] = (float(r[f"episode_{metric}"]), int(float(episodes)) if episodes else None)
+    return out
+
+
+def run_speed(run_dir: Path, seed_steps: int = 2500) -> float | None:
+    """Median agent steps/s of the run's training episodes after the seed phase (train.csv)."""
+    import statistics
+
+    path = run_dir / "train.csv"
+    if not path.is_file():
+        return None
+    with open(path) as f:
+        rates = [float(r["agent_steps_per_second"]) for r in csv.DictReader(f)
+                 if int(float(r["agent_step"])) > seed_steps + 500 and r.get("agent_steps_per_second")]
+    return statistics.median(rates) if rates else None
+
+
+def published_at(task: str, obs: str, frames: int = PARITY_FRAMES) -> list[float]:
+    """The published TD-MPC2 seeds' values at ``frames`` (state or pixel curves), in seed order."""
+    path = reference_csv("tdmpc2-pixels" if obs == "rgb" else "tdmpc2", task)
+    if not path.is_file():
+        return []
+    return [interp(c, frames) for _, c in sorted(read_curve(path, metric_for(task)).items())]
+
+
+def parity_rows(out: Path) -> list[dict]:
+    """One row per panel run directory found under ``out`` (plus a pending row for panel entries not started)."""
+    import json
+
+    rows = []
+    for task, model_size, obs in PANEL:
+        metric = metric_for(task)
+        published = published_at(task, obs)
+        base = parity_dir(out, task, model_size, obs, 0).parent
+        seeds = sorted(int(d.name) for d in base.iterdir() if d.is_dir() and d.name.isdigit()) if base.is_dir() else []
+        ours: dict[int, float | None] = {}
+        for seed in seeds or [1]:
+            run_dir = parity_dir(out, task, model_size, obs, seed)
+            evals = read_eval(run_dir / "eval.csv", metric) if (run_dir / "eval.csv").is_file() else {}
+            final = evals.get(PARITY_FRAMES)
+            ours[seed] = final[0] if final else None
+            elapsed = None
+            if (run_dir / "eval.csv").is_file():
+                with open(run_dir / "eval.csv") as f:
+                    times = [float(r["elapsed_time"]) for r in csv.DictReader(f)]
+                elapsed = times[-1] if times else None
+            machine = None
+            if (run_dir / "machine.jsonl").is_file():
+                lines = (run_dir / "machine.jsonl").read_text().splitlines()
+                machine = json.loads(lines[-1]) if lines else None
+            rows.append({"task": task, "model_size": model_size, "obs": obs, "seed": seed, "metric": metric,
+                         "evals": evals, "final": ours[seed], "final_episodes": final[1] if final else None,
+                         "frames": max(evals) if evals else 0, "published": published, "elapsed": elapsed,
+                         "speed": run_speed(run_dir), "machine": machine, "started": bool(evals)})
+        status = verdict(task, ours, published) if published else "n/a"
+        for r in rows:
+            if (r["task"], r["model_size"], r["obs"]) == (task, model_size, obs):
+                r["verdict"] = status
+    return rows
+
+
+def _fmt(metric: str, v: float | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.2f}" if metric == "success" else f"{v:.0f}"
+
+
+def parity_report(args: argparse.Namespace) -> None:
+    """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``)."""
+    out, page, plots = Path(args.out), Path(args.page), Path(args.plots)
+    rows = parity_rows(out)
+    plots.mkdir(parents=True, exist_ok=True)
+    rel = lambda path: Path(__import__("os").path.relpath(path, page.parent)).as_posix()
+    table = ["| task | obs | model size | seed | ours at 100k frames | frames reached | published TD-MPC2 seeds at "
+             "100k | pass at | result | wall time | agent steps/s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m = r["metric"]
+        pub = ", ".join(_fmt(m, v) for v in r["published"]) or "n/a"
+        threshold = _fmt(m, pass_threshold(r["task"], r["published"])) if r["published"] else "-"
+        result = r["verdict"]
+        if result == "pending":
+            result = f"running ({r['frames']:,} frames)" if r["started"] and r["final"] is None else \
+                ("not started" if not r["started"] else "pending (seed 2)")
+        wall = f"{r['elapsed'] / 3600:.1f} h" if r["elapsed"] else "-"
+        speed = f"{r['speed']:.1f}" if r["speed"] else "-"
+        table.append(f"| {r['task']} | {r['obs']} | {r['model_size']} | {r['seed']} | {_fmt(m, r['final'])} | "
+                     f"{r['frames']:,} | {pub} | {threshold} | {result} | {wall} | {speed} |")
+    figures = []
+    for task, obs in dict.fromkeys((t, o) for t, _, o in PANEL):
+        name = task + ("-rgb" if obs == "rgb" else "")
+        path = plots / f"{name}.png"
+        if _plot_parity(task, obs, [r for r in rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]], path):
+            figures.append(f"![{name}]({rel(path)})")
+    machines = sorted({r["machine"]["cpu"] + f", {r['machine']['cores']} cores"
+                       + (f", {'/'.join(r['machine']['isa'])}" if r["machine"].get("isa") else "")
+                       for r in rows if r["machine"]})
+    commands = []
+    for task, model_size, obs in PANEL:
+        entry = task if (model_size, obs) == (1, "state") else f"{task}:{model_size}" + (":rgb" if obs == "rgb" else "")
+        commands.append(f"OMP_NUM_THREADS=1 python benchmarks/learning.py parity {entry} --seeds 1")
+    example = " ".join(["tdmpc2", *parity_command("cartpole-swingup", 1, "state", 1, out)[3:]])
+    text = PAGE.format(table="\n".join(table), figures="\n\n".join(figures) or "(no runs yet)",
+                       machines="; ".join(machines) or "-", commands="\n".join(commands), example=example,
+                       protocol=" ".join(PARITY_PROTOCOL))
+    page.parent.mkdir(parents=True, exist_ok=True)
+    page.write_text(text)
+    print("\n".join(table))
+
+
+PAGE = """# Learning results
+
+TD-MPC2 trained with this package's defaults (the paper's hyperparameters; on a CPU the default fast numerics)
+against the published TD-MPC2 curves (`step` = environment frames, action repeat 2). A run **passes** at 100k
+frames when its return is at least 0.9 x the lowest published seed (Meta-World: a success rate of at least 0.8);
+where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and 2 does.
+
+**Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
+100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
+process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below.
+Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs.
+
+{table}
+
+Machine: {machines}.
+
+## Curves
+
+Ours (black: model_size=1; red: model_size=5) over the published TD-MPC2 seeds (blue; pixels: the published pixel
+runs) and, where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
+
+{figures}
+
+## Reproduce
+
+Each run is resumable: the same command continues it from its last checkpoint (the replay buffer is part of the
+checkpoint). Results land in `benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`,
+`train.csv`, `config.json`, `machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report
+--parity`.
+
+```bash
+{commands}
+```
+
+Each is `tdmpc2 train` with the panel's protocol ({protocol}), e.g.
+
+```bash
+{example}
+```
+"""
+
+
+def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
+    """Our runs of one task (every model size and seed) over the published curves up to 200k frames."""
+    plt = _pyplot()
+    if plt is None:
+        return False
+    metric = metric_for(task)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    algos = (("tdmpc2-pixels", "tab:blue", "TD-MPC2 pixels"),) if obs == "rgb" else (
+        ("tdmpc2", "tab:blue", "TD-MPC2"), ("sac", "tab:green", "SAC"), ("dreamerv3", "tab:purple", "DreamerV3"))
+    for algo, color, label in algos:
+        ref_path = reference_csv(algo, task)
+        if not ref_path.is_file():
+            continue
+        for i, curve in enumerate(read_curve(ref_path, metric).values()):
+            pts = [(x, y) for x, y in curve if x <= 200_000]
+            ax.plot(*zip(*pts, strict=True), color=color, alpha=0.45, marker=".",
+                    label=f"{label} (published)" if i == 0 else None)
+    for r in rows:
+        pts = sorted((x, v) for x, (v, _) in r["evals"].items())
+        color = "black" if r["model_size"] == 1 else "tab:red"
+        ax.plot(*zip(*pts, strict=True), color=color, marker="o", ms=3,
+                label=f"ours, model_size={r['model_size']}, seed {r['seed']}")
+    ax.set_xlim(0, 205_000)
+    _save(plt, fig, ax, task + (" (pixels)" if obs == "rgb" else ""),
+          "success rate" if metric == "success" else "episode return", path)
+    return True
 
 
 def read_runs(task_dir: Path, metric: str) -> dict[str, dict[int, float]]:
@@ -233,15 +516,29 @@ def main() -> None:
     r.add_argument("--frames", type=int, default=100_000)
     r.add_argument("--seeds", nargs="+", type=int, default=[1])
     r.add_argument("--out", default="benchmarks/results/cpu")
+    par = sub.add_parser("parity", help="run learning-parity panel entries (task[:model_size[:obs]])")
+    par.add_argument("runs", nargs="+")
+    par.add_argument("--seeds", nargs="+", type=int, default=[1])
+    par.add_argument("--out", default="benchmarks/results/parity")
     rep = sub.add_parser("report")
-    rep.add_argument("--out", default="benchmarks/results/cpu")
+    rep.add_argument("--out", default=None, help="results directory (default: benchmarks/results/parity with "
+                     "--parity, else benchmarks/results/cpu)")
+    rep.add_argument("--parity", action="store_true", help="the learning-parity panel: write the results page")
+    rep.add_argument("--page", default="docs/results.md")
+    rep.add_argument("--plots", default="docs/results")
     cmp = sub.add_parser("compare", help="two result directories side by side at common frames")
     cmp.add_argument("a")
     cmp.add_argument("b")
     cmp.add_argument("--plot", help="also write <task>.png with both settings' seeds into this directory")
     args = p.parse_args(argv)
     args.overrides = overrides
-    {"run": run, "report": report, "compare": compare}[args.command](args)
+    if args.command == "report":
+        if args.out is None:
+            args.out = "benchmarks/results/parity" if args.parity else "benchmarks/results/cpu"
+        if args.parity:
+            parity_report(args)
+            return
+    {"run": run, "parity": parity, "report": report, "compare": compare}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,79 @@
+"""The learning-parity report (benchmarks/learning.py): pass rule and table rows from small hand-written CSVs."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def learning():
+    spec = importlib.util.spec_from_file_location("learning_bench", ROOT / "benchmarks" / "learning.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+PUBLISHED = [790.0, 868.0, 861.0]  # threshold 0.9 x 790 = 711
+
+
+@pytest.mark.parametrize(("ours", "expected"), [
+    ({1: 712.0}, "pass"),                 # seed 1 alone, above 711
+    ({1: 711.0}, "pass"),                 # at the threshold
+    ({1: 700.0}, "pending"),              # seed 1 short: seed 2 decides
+    ({1: 700.0, 2: 730.0}, "pass"),       # mean 715
+    ({1: 700.0, 2: 720.0}, "fail"),       # mean 710
+    ({1: None}, "pending"),               # not at 100k frames yet
+    ({1: 900.0, 2: 100.0}, "pass"),       # seed 1 passes on its own; seed 2 is not needed
+])
+def test_verdict_returns(learning, ours, expected):
+    assert learning.verdict("cartpole-swingup", ours, PUBLISHED) == expected
+
+
+def test_verdict_success_rate(learning):
+    # Meta-World: a success rate of 0.8, whatever the published seeds reached
+    assert learning.pass_threshold("mw-drawer-open", [1.0, 1.0, 1.0]) == 0.8
+    assert learning.verdict("mw-drawer-open", {1: 0.8}, [1.0, 1.0, 1.0]) == "pass"
+    assert learning.verdict("mw-drawer-open", {1: 0.7, 2: 0.8}, [1.0, 1.0, 1.0]) == "fail"
+    assert learning.verdict("mw-drawer-open", {1: 0.7, 2: 1.0}, [1.0, 1.0, 1.0]) == "pass"
+
+
+def test_parse_entry(learning):
+    assert learning.parse_entry("walker-run") == ("walker-run", 1, "state")
+    assert learning.parse_entry("walker-run:5") == ("walker-run", 5, "state")
+    assert learning.parse_entry("finger-spin:1:rgb") == ("finger-spin", 1, "rgb")
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def test_parity_rows_from_csv(learning, tmp_path, monkeypatch):
+    ref = tmp_path / "reference"
+    _write(ref / "tdmpc2" / "cartpole-swingup.csv",
+           "step,reward,seed\n0,1,1\n100000,790,1\n0,2,2\n100000,868,2\n0,3,3\n100000,861,3\n")
+    _write(ref / "tdmpc2" / "walker-run.csv", "step,reward,seed\n0,1,1\n100000,700,1\n")
+    monkeypatch.setattr(learning, "REFERENCE", ref)
+    out = tmp_path / "parity"
+    header = "step,agent_step,episode_reward,episode_success,elapsed_time,eval_episodes\n"
+    # cartpole-swingup: seed 1 at 700 (short of 711), seed 2 at 730 -> mean 715 passes
+    _write(out / "cartpole-swingup" / "1" / "1" / "eval.csv",
+           header + "0,0,30,0,10,3\n10000,5000,200,0,600,3\n100000,50000,700,0,7200,10\n")
+    _write(out / "cartpole-swingup" / "1" / "2" / "eval.csv",
+           header + "0,0,25,0,10,3\n100000,50000,730,0,7000,10\n")
+    # walker-run model_size=1: still running at 20k frames
+    _write(out / "walker-run" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n20000,10000,300,0,900,3\n")
+    rows = {(r["task"], r["model_size"], r["obs"], r["seed"]): r for r in learning.parity_rows(out)}
+    a, b = rows[("cartpole-swingup", 1, "state", 1)], rows[("cartpole-swingup", 1, "state", 2)]
+    assert (a["final"], a["final_episodes"], b["final"]) == (700.0, 10, 730.0)
+    assert a["published"] == [790.0, 868.0, 861.0]
+    assert a["verdict"] == b["verdict"] == "pass"
+    w = rows[("walker-run", 1, "state", 1)]
+    assert (w["final"], w["frames"], w["verdict"], w["started"]) == (None, 20_000, "pending", True)
+    assert not rows[("walker-run", 5, "state", 1)]["started"]
+    assert rows[("reacher-easy", 1, "state", 1)]["verdict"] == "n/a"  # no published curve in this reference dir
