@@ -7,7 +7,7 @@ PY=${PYTHON:-python3.11}
 . .venv/bin/activate
 python -m pip install -q -U pip
 # torch==2.13.0 is pinned (a CPU wheel here); the constraint keeps extras from pulling another build.
-python -m pip install -q -c constraints.txt -e ".[dev,metaworld,myosuite,maniskill,gym,datasets]"
+python -m pip install -q -c constraints.txt -e ".[dev,metaworld,myosuite,maniskill,gym,datasets,video]"
 # ManiSkill needs a Vulkan device; on a CPU a private Mesa 25 lavapipe works (tests skip without it).
 if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
     eval "$(bash scripts/install_vulkan_cpu.sh 2>/dev/null)" || echo "no CPU Vulkan: ManiSkill tests will skip"

@@ -205,6 +205,11 @@ def test_finetuning_starts_from_the_multitask_model_and_trains(pretrained, tmp_p
     result = trainer.train()
     end = trainer.agent.model.state_dict()
     assert result.num_updates > 0
+    # Every stored action, the seed phase's random ones (steps 0..500) included, is zero in the padded dimensions
+    # (cartpole has 1 of the set's 6), as the multitask data, the planner and the policy have them.
+    actions = torch.cat([ep["action"][1:] for ep in trainer.buffer.episodes()])
+    assert len(actions) >= 500 and actions[:, 0].abs().sum() > 0 and torch.equal(actions[:, 1:],
+                                                                                  torch.zeros_like(actions[:, 1:]))
     assert not torch.equal(start["encoder.0.weight"], end["encoder.0.weight"])
     assert not torch.equal(start["task_emb.weight"], end["task_emb.weight"])
     assert main(["evaluate", f"checkpoint={tmp_path / 'models' / 'final.pt'}", "eval_episodes=1"]) == 0
@@ -254,3 +259,34 @@ def test_half_precision_chunks_stay_half_and_sample_float32(tmp_path):
     batch = buf.sample()
     assert batch.obs.dtype == batch.action.dtype == batch.reward.dtype == torch.float32
     assert torch.all(batch.task == 4)
+
+
+def test_offline_training_stops_at_a_safe_point_and_resumes(dataset, tmp_path):
+    """SIGTERM in the 13th offline update: it completes, the run stops with a checkpoint at update 13 (the
+    evaluation at 10 recorded once, its 10.pt kept); the resumed run does the remaining 7 and evaluates 20."""
+    import os
+    import signal
+
+    from tdmpc2 import checkpoint as ckpt_io
+
+    first = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, eval_episodes=0)))
+    initial = {k: v.clone() for k, v in first.agent.model.state_dict().items()}
+    update, calls = first.agent.update, [0]
+
+    def signalling(batch):
+        calls[0] += 1
+        if calls[0] == 13:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return update(batch)
+
+    first.agent.update = signalling
+    result = first.train()
+    assert result.interrupted and not result.forced and result.num_updates == 13
+    ckpt = ckpt_io.load_file(tmp_path / "models" / "checkpoint.pt")
+    assert ckpt["trainer"]["step"] == 13 and ckpt["agent"]["optim"]["state"][0]["step"] == 13
+    assert not (tmp_path / "models" / "final.pt").exists()
+    second = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, eval_episodes=0, resume="true")))
+    assert second.step == 13
+    result = second.train()
+    assert not result.interrupted and result.num_updates == 20
+    assert not torch.equal(initial["encoder.0.weight"], second.agent.model.state_dict()["encoder.0.weight"])

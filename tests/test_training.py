@@ -169,3 +169,20 @@ def test_pixel_observations_train(tmp_path):
     for conv in ("encoder.2.weight", "encoder.8.weight"):  # first and last conv layers
         assert not torch.equal(before[conv], after[conv]), conv
     assert trainer.buffer.sample().obs.dtype == torch.uint8
+
+
+def test_metric_sums_mean_and_hold_no_update_outputs():
+    """The trainers' metric accumulator gives the per-key mean of the updates' metrics (any dtype) and keeps one
+    running tensor per key, not the updates' own outputs (retaining those grew compiled runs by ~2 MB/update)."""
+    from tdmpc2.trainer import MetricSums
+
+    sums = MetricSums()
+    outputs = [{"loss": torch.tensor(v), "norm": torch.tensor(2 * v, dtype=torch.bfloat16)} for v in (1.0, 2.0, 6.0)]
+    for m in outputs:
+        sums.append(m)
+    assert len(sums) == 3
+    assert sums.means() == {"loss": 3.0, "norm": 6.0}
+    held = {id(t) for t in sums.sums.values()}
+    assert not held & {id(t) for m in outputs for t in m.values()}
+    sums.clear()
+    assert sums.means() == {} and len(sums) == 0

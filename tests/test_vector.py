@@ -89,17 +89,19 @@ def stored_episodes(buffer: ReplayBuffer) -> list[dict[str, torch.Tensor]]:
     return buffer.episodes()
 
 
-def check_staggered_episode(ep: dict[str, torch.Tensor]) -> int:
+def check_staggered_episode(ep: dict[str, torch.Tensor], partial: bool = False) -> int:
     """A complete episode of the staggered env: one seed and episode id, t = 0..T, T its termination step (or the
-    time limit), terminated only in the last row of terminated episodes. Returns T."""
+    time limit), terminated only in the last row of terminated episodes. Returns T. ``partial``: an episode ended
+    early by a stop (stored as truncated): shorter, never terminated."""
     obs = ep["obs"]
     n = obs.shape[0]
     assert torch.equal(obs[:, :2], obs[:1, :2].expand(n, 2))
     assert torch.equal(obs[:, 2], torch.arange(n, dtype=torch.float32))
     stop = termination_step(int(obs[0, 0]), int(obs[0, 1]))
-    assert n - 1 == (stop if stop is not None else LIMIT)
+    full = stop if stop is not None else LIMIT
+    assert n - 1 < full if partial else n - 1 == full
     expected = torch.zeros(n)
-    expected[-1] = float(stop is not None)
+    expected[-1] = float(stop is not None and not partial)
     assert torch.equal(ep["terminated"], expected)
     assert torch.isnan(ep["action"][0]).all() and torch.isfinite(ep["action"][1:]).all()
     return n - 1
@@ -112,7 +114,7 @@ def assert_same_episode(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) 
 
 
 def no_eval(trainer: OnlineTrainer) -> OnlineTrainer:
-    trainer._eval = lambda step: None  # collection tests do not need (slow) evaluation episodes
+    trainer._eval = lambda step: True  # collection tests do not need (slow) evaluation episodes
     return trainer
 
 
@@ -257,20 +259,24 @@ def test_pixel_observations_two_envs(tmp_path):
 
 def test_resume_with_two_envs(tmp_path):
     """num_envs=2: a crash after the checkpoint at agent step 30 (partial episodes dropped, counted as
-    unstored_steps), resume, Ctrl-C at agent step 70, resume again: the run ends with exactly ``steps`` updates,
-    every evaluation once, train.csv matching the buffer, and only complete episodes stored."""
+    unstored_steps), resume, a stop requested during the vector step at agent step 70 (it completes with the
+    first of its two updates, the second is owed; the episodes in progress end there as truncated), resume
+    again: the run ends with exactly ``steps`` updates, every evaluation once, train.csv matching the buffer,
+    complete episodes plus the two the stop ended."""
     args = [f"task={TASK}", "num_envs=2", "steps=120", "seed_steps=20", "eval_freq=40", "eval_episodes=1",
             "checkpoint_freq=30", "save_buffer=true"]
     ckpt_path = tmp_path / "models" / "checkpoint.pt"
 
-    def run(*extra: str, fail_at: int | None = None, error: type[BaseException] = RuntimeError):
+    def run(*extra: str, fail_at: int | None = None, stop_at: int | None = None):
         trainer = make_trainer(tmp_path, *args, *extra)
         calls, step = [0], trainer.envs.step
 
         def failing_step(actions):
             calls[0] += 1
             if calls[0] == fail_at:
-                raise error("stop here")
+                raise RuntimeError("stop here")
+            if calls[0] == stop_at:
+                trainer.stop.request("test")  # what SIGINT/SIGTERM do
             return step(actions)
 
         trainer.envs.step = failing_step
@@ -284,10 +290,11 @@ def test_resume_with_two_envs(tmp_path):
     stored = sum(n - 1 for n in ckpt_io.load_file(ckpt_path)["buffer"]["lens"])
     assert saved["unstored_steps"] > 0 and stored + saved["unstored_steps"] == 30
 
-    second = run("resume=true", fail_at=(70 - 30) // 2 + 1, error=KeyboardInterrupt)
+    second = run("resume=true", stop_at=(70 - 30) // 2 + 1)
     assert second.train().interrupted
     saved = ckpt_io.load_file(ckpt_path)["trainer"]
-    assert saved["step"] == 70 and saved["num_updates"] == 20 + 49
+    assert saved["step"] == 72 and saved["num_updates"] == 20 + 50 and saved["pending_updates"] == 1
+    assert saved["unstored_steps"] == 0  # the episodes in progress were stored (ended by the stop)
 
     third = run("resume=true")
     result = third.train()
@@ -299,8 +306,12 @@ def test_resume_with_two_envs(tmp_path):
     assert agent_steps == sorted(agent_steps) and {int(r["env"]) for r in log} == {0, 1}
     episodes = stored_episodes(third.buffer)
     assert len(episodes) == result.episodes
-    for ep, row in zip(episodes, log, strict=True):
-        assert check_staggered_episode(ep) == int(float(row["episode_length"]))
+    stopped = [int(r["agent_step"]) == 72 and int(float(r["episode_length"])) > 0 for r in log]
+    for ep, row, partial in zip(episodes, log, stopped, strict=True):
+        length = int(float(row["episode_length"]))
+        done = check_staggered_episode(ep, partial=partial and length < LIMIT
+                                       and length != termination_step(int(ep["obs"][0, 0]), int(ep["obs"][0, 1])))
+        assert done == length
         assert int(ep["obs"][0, 0]) == 1 + int(row["env"])
 
 

@@ -13,9 +13,13 @@ from . import kernels
 from . import math as tmath
 from .config import Config, discount_for
 from .envs.spec import EnvSpec
+from .logger import note_once
 from .planner import MPPI
 from .scale import RunningScale
 from .world_model import WorldModel
+
+#: The update metrics whose finiteness is tracked (see TDMPC2.nonfinite_updates).
+NONFINITE_KEYS = ("total_loss", "grad_norm", "pi_loss", "pi_grad_norm")
 
 
 @dataclass
@@ -126,6 +130,9 @@ class TDMPC2:
         H = cfg.horizon
         self._rho = cfg.rho ** torch.arange(H + 1, device=self.device, dtype=torch.float32)  # (H+1,)
         self._prev_mean = torch.zeros(H, 1, spec.action_dim, device=self.device)
+        # Which of NONFINITE_KEYS has been NaN/inf in an update since the last nonfinite_updates(): accumulated on
+        # the device, so update() has no host sync; the trainer reads it once per episode and before checkpoints.
+        self._nonfinite = torch.zeros(len(NONFINITE_KEYS), dtype=torch.bool, device=self.device)
         self._autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.dtype == "bfloat16"
             else contextlib.nullcontext()
@@ -137,6 +144,7 @@ class TDMPC2:
         self._pi_loss_fn = self._pi_loss
         self._plan_fn = self.planner.plan
         self._cudagraphs = cfg.compile and self.device.type == "cuda"
+        self._compile_pending = bool(cfg.compile)  # the first compiled call is announced (it takes minutes)
         if cfg.compile:
             if self.device.type == "cuda":
                 # CUDA graphs remove the launch overhead of the many small kernels.
@@ -162,6 +170,12 @@ class TDMPC2:
                     ir_log.addFilter(_EmbeddingRenormNote())
             self._model_loss_fn = torch.compile(self._model_loss, dynamic=False, **opts)
             self._pi_loss_fn = torch.compile(self._pi_loss, dynamic=False, **opts)
+
+    def _note_compile(self) -> None:
+        """Say once per process, before the first compiled call, why the program is silent for a while."""
+        self._compile_pending = False
+        note_once("compile", "compiling the planner and update, about 1-3 minutes the first time, cached afterwards "
+                             "(compile=false skips it)")
 
     # -- acting ----------------------------------------------------------------------------------------------
     @property
@@ -203,6 +217,8 @@ class TDMPC2:
                 if self._prev_mean.shape[1] != n:
                     self._prev_mean = torch.zeros(self.cfg.horizon, n, self.spec.action_dim, device=self.device)
                 noise_free = eval_mode and not self.cfg.eval_noise
+                if self._compile_pending:
+                    self._note_compile()
                 if self._cudagraphs:
                     torch.compiler.cudagraph_mark_step_begin()
                 action, mean = self._plan_fn(
@@ -225,6 +241,8 @@ class TDMPC2:
         """
         batch = batch.to(self.device)
         cfg, model = self.cfg, self.model
+        if self._compile_pending:
+            self._note_compile()
         if self._cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
         model.train()
@@ -252,6 +270,7 @@ class TDMPC2:
         model.eval()
         metrics.update(pi_metrics)
         metrics["pi_scale"] = self.scale.value[0].detach()
+        self._nonfinite |= ~torch.isfinite(torch.stack([metrics[k].float() for k in NONFINITE_KEYS]))
         if self._cudagraphs:
             # CUDA-graph outputs are overwritten by the next replay; the trainer keeps metrics across updates.
             metrics = {k: v.clone() for k, v in metrics.items()}
@@ -349,6 +368,13 @@ class TDMPC2:
             "pi_scaled_entropy": info["scaled_entropy"].mean().detach(),
         }
         return pi_loss, new_scale, metrics
+
+    def nonfinite_updates(self) -> list[str]:
+        """The losses / gradient norms that were NaN or infinite in an update since the last call (one host sync),
+        and clear the flags."""
+        flags = self._nonfinite.tolist()
+        self._nonfinite.zero_()
+        return [k for k, bad in zip(NONFINITE_KEYS, flags, strict=True) if bad]
 
     # -- state -----------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -19,6 +19,7 @@ import torch
 from .agent import TDMPC2
 from .config import parse_overrides
 from .envs import make_env
+from .usage import BENCH_KEYS  # the extra keys' defaults, as `tdmpc2 bench --help` shows them
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -147,7 +148,8 @@ def machine() -> dict:
 
 def main(args: list[str]) -> int:
     """``tdmpc2 bench [repeats=N] [loop_steps=N] key=value ...``: prints one JSON line of results."""
-    repeats, loop_steps, rest = 10, 0, []
+    repeats, loop_steps = BENCH_KEYS["repeats"].default, BENCH_KEYS["loop_steps"].default
+    rest: list[str] = []
     for a in args:
         if a.startswith("repeats="):
             repeats = int(a.split("=", 1)[1])

@@ -4,9 +4,19 @@ Episodes are stored contiguously in preallocated row storage (FIFO over rows). A
 T+1 rows: row 0 holds the first observation with NaN action/reward, row t holds (obs_t, a_{t-1}, r_{t-1},
 terminated_{t-1}). Slices of H+1 rows never cross an episode boundary, so truncation never leaks into a target,
 and ``terminated`` is kept per step.
+
+With ``store=DIR`` the row storage is memory-mapped files in ``DIR`` (``<key>.bin`` plus ``row_episode.bin``, the
+episode id + 1 of each row; ``store.json`` describes them): an episode is on disk as soon as it is added, and a
+checkpoint records only the small index (:meth:`state_dict`), so it costs the new rows, not the whole buffer. On
+resume :meth:`load_state_dict` maps the files again and keeps each indexed episode whose rows still carry its id
+(after a SIGKILL a run may have overwritten the oldest ones after its last checkpoint; those are dropped).
 """
 
 from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,10 +37,16 @@ class ReplayBuffer:
         sampling: "trajectory" (reference/torchrl SliceSampler: episode uniformly, then a start uniformly) or
             "window" (uniform over all valid windows, so long and short episodes are sampled by their size).
         seed: seed of the sampling RNG.
+        store: folder for memory-mapped storage (see the module docstring); None: storage in memory.
     """
 
-    def __init__(self, capacity: int, horizon: int, batch_size: int, sampling: str = "trajectory", seed: int = 0):
+    def __init__(self, capacity: int, horizon: int, batch_size: int, sampling: str = "trajectory", seed: int = 0,
+                 store: str | Path | None = None):
         self.capacity = int(capacity)
+        self.store = None if store is None else Path(store)
+        self._maps: dict[str, np.memmap] = {}
+        self._row_episode: torch.Tensor | None = None  # store only: episode id + 1 per row (0: never written)
+        self.dropped_on_load = 0  # episodes of a loaded index whose rows had been overwritten
         self.horizon = horizon
         self.batch_size = batch_size
         self.sampling = sampling
@@ -69,10 +85,47 @@ class ReplayBuffer:
     def num_stored_episodes(self) -> int:
         return len(self._starts)
 
-    def _allocate(self, episode: dict[str, torch.Tensor]) -> None:
-        self._data = {
-            k: torch.empty((self.capacity, *v.shape[1:]), dtype=v.dtype) for k, v in episode.items()
-        }
+    def _allocate(self, episode: dict[str, torch.Tensor], reopen: bool = False) -> None:
+        """Storage for ``capacity`` rows shaped like ``episode``'s: in memory, or the store's files (created empty,
+        as sparse files; ``reopen``: map the existing files of a resumed run)."""
+        if self.store is None:
+            self._data = {
+                k: torch.empty((self.capacity, *v.shape[1:]), dtype=v.dtype) for k, v in episode.items()
+            }
+            return
+        fields = {k: (str(v.numpy().dtype), list(v.shape[1:])) for k, v in episode.items()}
+        fields["row_episode"] = ("int64", [])
+        meta = {"capacity": self.capacity, "fields": fields}
+        self.store.mkdir(parents=True, exist_ok=True)
+        meta_path = self.store / "store.json"
+        if reopen:
+            found = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+            files = [self.store / f"{k}.bin" for k in fields]
+            if found is None or found["fields"] != json.loads(json.dumps(fields)) \
+                    or not all(f.is_file() for f in files):
+                raise FileNotFoundError(f"the replay buffer store {self.store} is missing or does not match the "
+                                        "checkpoint")
+            # A resumed run with a larger capacity (a longer `steps`) grows the files (rows keep their places, so
+            # the index stays valid); a smaller one keeps the store's.
+            self.capacity = meta["capacity"] = max(self.capacity, found["capacity"])
+            for f, (dtype, shape) in zip(files, fields.values(), strict=True):
+                size = self.capacity * np.dtype(dtype).itemsize * int(np.prod(shape, dtype=np.int64))
+                if f.stat().st_size < size:
+                    os.truncate(f, size)
+        self._maps = {}
+        for k, (dtype, shape) in fields.items():
+            path = self.store / f"{k}.bin"
+            mode = "r+" if reopen else "w+"
+            self._maps[k] = np.memmap(path, dtype=np.dtype(dtype), mode=mode, shape=(self.capacity, *shape))
+        meta_path.write_text(json.dumps(meta, indent=1) + "\n")
+        tensors = {k: torch.from_numpy(m) for k, m in self._maps.items()}
+        self._row_episode = tensors.pop("row_episode")
+        self._data = tensors
+
+    def flush(self) -> None:
+        """Write the store's dirty pages to disk (a checkpoint calls this before recording the index)."""
+        for m in self._maps.values():
+            m.flush()
 
     def add(self, episode: dict[str, torch.Tensor]) -> None:
         """Add one finished episode: tensors with T+1 rows (keys obs, action, reward, terminated[, task])."""
@@ -91,6 +144,8 @@ class ReplayBuffer:
         self._starts, self._lens, self._ids = self._starts[keep], self._lens[keep], self._ids[keep]
         for k, v in episode.items():
             self._data[k][lo:hi] = v
+        if self._row_episode is not None:
+            self._row_episode[lo:hi] = self.num_episodes + 1
         self._starts = np.append(self._starts, lo)
         self._lens = np.append(self._lens, n)
         self._ids = np.append(self._ids, self.num_episodes)
@@ -140,10 +195,15 @@ class ReplayBuffer:
 
     # -- checkpointing ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
+        """The index (and RNG) of the buffer; with a store the rows stay in its files (flushed here) and
+        ``data`` is None, else ``data`` holds a copy of the used rows."""
         used = int(self._starts.max() + self._lens[self._starts.argmax()]) if len(self._starts) else 0
-        return {
+        in_store = self.store is not None
+        if in_store:
+            self.flush()
+        state = {
             "capacity": self.capacity,
-            "data": None if self._data is None else {k: v[:used].clone() for k, v in self._data.items()},
+            "data": None if self._data is None or in_store else {k: v[:used].clone() for k, v in self._data.items()},
             "cursor": self._cursor,
             "starts": self._starts.copy(),
             "lens": self._lens.copy(),
@@ -152,13 +212,39 @@ class ReplayBuffer:
             "num_rows_added": self.num_rows_added,
             "rng": self.rng.bit_generator.state,
         }
+        if in_store and self._data is not None:
+            state["store"] = {k: (str(v.dtype).removeprefix("torch."), list(v.shape[1:]))
+                              for k, v in self._data.items()}
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        if state["data"] is not None:
+        """Restore from :meth:`state_dict`: rows copied from ``data`` (in-memory buffers, and checkpoints of
+        earlier versions, which held the rows; into the store if this buffer has one), or the store's files
+        mapped again when the state is a store's index."""
+        # Storage first: if it cannot be had (a missing store), the buffer stays empty rather than indexing nothing.
+        self.capacity = max(self.capacity, int(state["capacity"]))
+        if state.get("data") is not None:
             self._allocate({k: v[:1] for k, v in state["data"].items()})
             for k, v in state["data"].items():
                 self._data[k][: len(v)] = v
+        elif state.get("store") is not None:
+            if self.store is None:
+                raise ValueError("the checkpoint's replay buffer is in a store folder (save_buffer=true): resume with "
+                                 "save_buffer=true to use it")
+            like = {k: torch.empty((1, *shape), dtype=getattr(torch, dtype)) for k, (dtype, shape) in
+                    state["store"].items()}
+            self._allocate(like, reopen=True)
         self._cursor = state["cursor"]
         self._starts, self._lens, self._ids = state["starts"], state["lens"], state["ids"]
         self.num_episodes, self.num_rows_added = state["num_episodes"], state["num_rows_added"]
         self.rng.bit_generator.state = state["rng"]
+        if self._row_episode is not None and state.get("data") is not None:
+            self._row_episode.zero_()
+            for s, n, i in zip(self._starts, self._lens, self._ids, strict=True):
+                self._row_episode[s:s + n] = int(i) + 1
+        elif self._row_episode is not None:
+            ok = np.array([bool((self._row_episode[s:s + n] == int(i) + 1).all())
+                           for s, n, i in zip(self._starts, self._lens, self._ids, strict=True)], dtype=bool)
+            self.dropped_on_load = int((~ok).sum())
+            if self.dropped_on_load:
+                self._starts, self._lens, self._ids = self._starts[ok], self._lens[ok], self._ids[ok]

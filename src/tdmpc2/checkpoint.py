@@ -7,8 +7,10 @@ A checkpoint is one ``torch.save`` file holding::
      "rng": {python, numpy, torch, cuda}, "buffer": {...} or None}
 
 Files are written to a temporary file in the same folder, flushed to disk and renamed over the target, so a
-crash at any moment leaves either the old or the new checkpoint, never a truncated one. Official checkpoints of
-nicklashansen/tdmpc2 (``{"model": state_dict}``) are recognised and converted (see ``convert.py``).
+crash at any moment leaves either the old or the new checkpoint, never a truncated one. The resume checkpoint is
+written by :func:`save_rotating`, which keeps the one before as ``<name>.prev.pt``; :func:`load_latest` falls back
+to it (with a warning) when the latest cannot be read. Official checkpoints of nicklashansen/tdmpc2
+(``{"model": state_dict}``) are recognised and converted (see ``convert.py``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import contextlib
 import dataclasses
 import os
 import random
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -52,6 +55,105 @@ def atomic_save(obj: Any, path: str | Path) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def previous_path(path: str | Path) -> Path:
+    """Where :func:`save_rotating` keeps the checkpoint before ``path``: ``checkpoint.pt`` -> ``checkpoint.prev.pt``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make renames in ``folder`` durable (a no-op where directories cannot be opened, e.g. Windows)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def save_rotating(obj: Any, path: str | Path) -> None:
+    """Write ``obj`` to ``path`` and keep the file it replaces as :func:`previous_path`, so the last two
+    checkpoints survive. At every moment ``path`` is a complete checkpoint: the new file is written and fsynced
+    as a temporary first (a failing write, e.g. a full disk, raises and leaves both old files as they were), the
+    old one is hard-linked (copied where links are unsupported) to the previous name, then the new one is renamed
+    over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        if path.is_file():
+            prev = previous_path(path)
+            fd2, prev_tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{prev.name}.", suffix=".tmp")
+            os.close(fd2)
+            try:
+                os.unlink(prev_tmp)
+                try:
+                    os.link(path, prev_tmp)
+                except OSError:
+                    shutil.copyfile(path, prev_tmp)
+                os.replace(prev_tmp, prev)
+            except BaseException:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(prev_tmp)
+                raise
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def checkpoint_exists(path: str | Path) -> bool:
+    """A resume checkpoint at ``path``, or the previous one (a crash between the renames of
+    :func:`save_rotating` cannot remove ``path``, but a user may have)."""
+    return Path(path).is_file() or previous_path(path).is_file()
+
+
+def load_latest(path: str | Path, required: tuple[str, ...] = ("agent", "trainer", "rng")) -> tuple[dict, Path,
+                                                                                                    list[str]]:
+    """The newest readable resume checkpoint: ``path``, else :func:`previous_path` (a corrupt or truncated latest
+    file, e.g. from a disk that filled up outside our atomic writes). Returns the checkpoint, the file it came
+    from and warnings to log. Raises CheckpointError when neither can be used."""
+    path = Path(path)
+    warnings: list[str] = []
+    errors = []
+    for candidate in (path, previous_path(path)):
+        if not candidate.is_file():
+            continue
+        try:
+            ckpt = load_file(candidate)
+            missing = [k for k in required if k not in ckpt]
+            if missing:
+                raise CheckpointError(f"checkpoint {str(candidate)!r} lacks {', '.join(missing)}")
+        except CheckpointError as e:
+            errors.append(str(e))
+            warnings.append(f"warning: {e}")
+            continue
+        if candidate != path:
+            warnings.append(f"warning: resuming from the previous checkpoint {candidate} instead")
+        return ckpt, candidate, warnings
+    raise CheckpointError("no usable checkpoint to resume from: " + "; ".join(errors or [f"{path} does not exist"]))
+
+
+def changed_settings(saved: dict, cfg, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
+    """``key: old -> new`` for every non-architecture key that differs between a checkpoint's config and ``cfg``
+    (architecture keys are refused by :func:`check_compatible`); e.g. a longer ``steps`` or another
+    ``eval_freq`` on resume, which is allowed and logged."""
+    out = []
+    for key, old in saved.items():
+        if key in ARCH_KEYS or key in ignore or not hasattr(cfg, key):
+            continue
+        new = getattr(cfg, key)
+        if old != new and not (isinstance(new, tuple) and list(new) == old):
+            out.append(f"{key}: {old!r} -> {new!r}")
+    return out
 
 
 def atomic_write_text(text: str, path: str | Path) -> None:
@@ -101,7 +203,9 @@ def load_file(path: str | Path) -> dict:
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # a truncated or foreign file
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except BaseException as e:  # a truncated or foreign file (unpickling errors are of many types)
         raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {e}") from e
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
         if ckpt.get("version", 0) > VERSION:

@@ -14,7 +14,7 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 
-from .config import Config, ConfigError, parse_overrides
+from .config import Config, ConfigError, _closest, parse_overrides
 
 USAGE = __doc__
 
@@ -89,15 +89,41 @@ def _evaluate(args: list[str]) -> int:
     if cfg.eval_tasks is not None:
         raise ConfigError(f"eval_tasks= selects tasks of a task set (mt30, mt80); task={cfg.task} is a single task")
     video: list | None = [] if cfg.save_video else None
-    # A finetuned multitask model is task-conditioned: its one task has id 0.
-    result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video, task=0 if spec.multitask else None)
+    # progress as given on this command line (default on), not as the checkpoint's training run had it
+    progress = _episode_progress(cfg.replace(progress=cli.progress), spec.has_success)
+    from .stop import StopRequest
+
+    # Ctrl-C / SIGTERM stop between episodes (a second one at once): the episodes run so far are reported.
+    with StopRequest().handle_signals() as stop:
+        # A finetuned multitask model is task-conditioned: its one task has id 0.
+        result = evaluate(agent, env, cfg.eval_episodes, seed=cfg.seed, video=video,
+                          task=0 if spec.multitask else None, on_episode=progress, stop=stop)
+    done = result["episodes"]
+    if done < cfg.eval_episodes:
+        print(f"stopped ({stop.reason}) after {done} of {cfg.eval_episodes} episodes")
+        if done == 0:
+            return 0
     print(f"{cfg.task}: reward {result['episode_reward']:.1f}, success {result['episode_success']:.2f}, "
-          f"length {result['episode_length']:.0f} ({cfg.eval_episodes} episodes)")
+          f"length {result['episode_length']:.0f} ({done} episodes)")
     if video:
         from .video import save_video
 
         print("video:", save_video(video, cfg.run_dir / "videos" / f"{cfg.task}-eval.mp4"))
     return 0
+
+
+def _episode_progress(cfg: Config, has_success: bool):
+    """``on_episode`` callback of :func:`tdmpc2.trainer.evaluate`: one line per finished episode with its return
+    (and success where the domain reports it) and an ETA (an episode can take minutes on a CPU)."""
+    from .logger import CountProgress
+
+    progress = CountProgress(cfg.eval_episodes, "eval episode", enabled=cfg.progress)
+
+    def on_episode(i: int, r: dict) -> None:
+        success = f" | success {r['episode_success']:.0f}" if has_success else ""
+        progress.update(i + 1, f"return {r['episode_reward']:.1f}{success} | length {r['episode_length']}")
+
+    return on_episode
 
 
 def _evaluate_set(agent, env, cfg: Config) -> int:
@@ -106,16 +132,27 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
     reward / 10 on the others); the results also go to ``<run_dir>/eval.json``."""
     import json
 
+    from .logger import CountProgress
     from .offline import eval_task_ids
     from .trainer import evaluate, evaluate_tasks
 
     ids = eval_task_ids(cfg, env.tasks)
+    # Tasks with the same episode length run side by side, so they finish in groups; the ETA is per task.
+    progress = CountProgress(len(env.tasks) if ids is None else len(ids), "tasks evaluated", enabled=cfg.progress)
+    finished: list[str] = []
 
     def report(name: str, r: dict) -> None:
         print(f"{name}: reward {r['episode_reward']:.1f}, success {r['episode_success']:.2f}, "
               f"length {r['episode_length']:.0f} ({cfg.eval_episodes} episodes)", flush=True)
+        finished.append(name)
+        progress.update(len(finished))
 
-    out = evaluate_tasks(agent, env, cfg.eval_episodes, tasks=ids, seed=cfg.seed, on_task=report)
+    from .stop import StopRequest
+
+    with StopRequest().handle_signals() as stop:  # Ctrl-C / SIGTERM: stop between episode rounds, report so far
+        out = evaluate_tasks(agent, env, cfg.eval_episodes, tasks=ids, seed=cfg.seed, on_task=report, stop=stop)
+    if out["stopped"]:
+        print(f"stopped ({stop.reason}): the results cover fewer episodes or tasks than asked")
     print(f"{cfg.task}: normalized score {out['normalized_score']:.2f} over {len(out['tasks'])} tasks")
     if cfg.save_video:
         from .video import save_video
@@ -132,13 +169,22 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from . import usage
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
-        print(USAGE)
+    if not argv or argv[0] in usage.HELP_FLAGS:
+        # `tdmpc2 help train` is `tdmpc2 train --help`
+        topic = argv[1] if len(argv) > 1 else None
+        topic = usage.ALIASES.get(topic, topic)
+        print(usage.command_help(topic) if topic in usage.COMMANDS else usage.main_help())
         return 0
     command, args = argv[0], argv[1:]
     if "=" in command:  # `tdmpc2 task=...` means train, like the reference's train.py
         command, args = "train", argv
+    command = usage.ALIASES.get(command, command)
+    if command in usage.COMMANDS and usage.wants_help(args):
+        print(usage.command_help(command))
+        return 0
     from .checkpoint import CheckpointError
     from .envs import MissingExtraError, UnknownTaskError
 
@@ -152,8 +198,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"done: {result.num_updates:,} updates; run dir {result.run_dir}")
             else:
                 print(f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}")
-            return 130 if result.interrupted else 0
-        if command in ("evaluate", "eval"):
+            # A stop at a safe point (Ctrl-C, SIGTERM) is a normal end: the checkpoint is written; 130 only when a
+            # second signal stopped it at once.
+            return 130 if result.forced else 0
+        if command == "evaluate":
             return _evaluate(args)
         if command == "describe":
             print(_describe(parse_overrides(args)))
@@ -172,11 +220,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{d.name}{extra}: {names}{pattern}")
             print("multitask sets: mt30, mt80")
             return 0
-        print(f"unknown command {command!r}\n{USAGE}", file=sys.stderr)
+        print(f"unknown command {command!r}.{_closest(command, list(usage.COMMANDS))}\n\n{usage.main_help()}",
+              file=sys.stderr)
         return 2
     except (ConfigError, UnknownTaskError, MissingExtraError, CheckpointError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a second Ctrl-C outside a training loop (e.g. evaluate)
+        print("stopped at once", file=sys.stderr)
+        return 130
+    except Exception as e:
+        from .trainer import NonFiniteError
+
+        if not isinstance(e, NonFiniteError):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -71,6 +71,10 @@ class Config:
     # environment
     task: str = "dog-run"
     obs: str = "state"
+    # ours: how DMControl frames are rendered (pixel observations and videos). "reference": dm_control's own
+    # physics.render with the model's settings (MSAA, shadows, floor reflection), the images the published pixel
+    # results were learned on; "fast": without them (about 5-6x cheaper on a CPU renderer, other images).
+    render: str = "reference"
     episodic: bool | None = None  # None: on where the task can terminate (ours); reference default false
     num_envs: int = 1  # ours: vectorized collection
     vector_backend: str = "sync"  # ours: num_envs in this process (sync) or one worker process each (async)
@@ -79,6 +83,9 @@ class Config:
     checkpoint: str | None = None
     eval_episodes: int = 10  # 0: no evaluation (throughput measurements)
     eval_freq: int = 50_000  # agent steps between evaluations (as in the reference; eval.csv logs frames too)
+    # ours: episodes of the evaluation at the last step (`steps`); None: eval_episodes. Lets a long run evaluate
+    # cheaply along the way and with the published protocol (10 episodes) at its final point.
+    final_eval_episodes: int | None = None
 
     # training
     steps: int = 10_000_000  # agent steps (environment frames = steps * action repeat)
@@ -171,7 +178,13 @@ class Config:
     fused_kernels: bool | None = None
     resume: bool = False
     checkpoint_freq: int | None = None  # agent steps between checkpoints; None: eval_freq
-    save_buffer: bool = False  # include the replay buffer in checkpoints (needed for an exact resume)
+    # The replay buffer is part of the run's state: its rows are memory-mapped files in <run dir>/buffer, written as
+    # episodes end, and checkpoints record its index, so resume is exact and a checkpoint costs only the new data.
+    # false: in memory only (large pixel runs); a resumed run then starts from an empty buffer (with a warning).
+    save_buffer: bool = True
+    # ours: a NaN/inf observation, reward or action from an environment: "error" stops the run naming the task,
+    # episode and step (after a checkpoint of the state before); "skip_episode" drops that episode with a warning.
+    nonfinite: str = "error"
     buffer_sampling: str = "trajectory"  # reference: episode uniform, then start; "window": uniform over windows
     eval_noise: bool = False  # reference evaluate.py quirk: exploration noise during evaluation
 
@@ -218,12 +231,14 @@ class Config:
 
 CHOICES: dict[str, tuple[Any, ...]] = {
     "obs": ("state", "rgb"),
+    "render": ("reference", "fast"),
     "model_size": (None, *MODEL_SIZES),
     "dtype": ("auto", "float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
     "finetune_set": (None, *TASK_SETS_NAMES),
     "entropy": ("reference", "squashed", "paper"),
+    "nonfinite": ("error", "skip_episode"),
 }
 
 # (low, high, low_inclusive, high_inclusive) for numeric keys.
@@ -247,7 +262,118 @@ POSITIVE_INTS = (
     "horizon", "num_bins", "num_enc_layers", "enc_dim", "num_channels", "mlp_dim", "latent_dim", "task_dim",
     "num_q", "simnorm_dim", "num_envs", "checkpoint_freq",
 )
-NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed", "eval_episodes")
+NONNEGATIVE_INTS = ("num_pi_trajs", "seed_steps", "seed", "eval_episodes", "final_eval_episodes")
+
+
+# Help for every key: (group, one line of meaning[, how the default reads when it is chosen at run time]).
+# `tdmpc2 <command> --help` is generated from this table together with the defaults of Config and CHOICES / RANGES /
+# POSITIVE_INTS / NONNEGATIVE_INTS, so the help cannot drift from what the parser accepts (tests/test_cli.py checks
+# that every field has an entry).
+HELP_GROUPS = ("task and environment", "model", "planning", "optimization", "evaluation and logging", "fast paths",
+               "multitask", "run control")
+_ENV, _MODEL, _PLAN, _OPT, _EVAL, _FAST, _MT, _RUN = HELP_GROUPS
+KEY_HELP: dict[str, tuple[str, ...]] = {
+    # task and environment
+    "task": (_ENV, "task name (`tdmpc2 tasks`), mt30/mt80 (multitask), gym/<id>, dmc/<domain>-<task> or "
+                   "module:factory"),
+    "obs": (_ENV, "observations: state vector, or rgb (3 stacked 64x64 frames; DMControl only)"),
+    "render": (_ENV, "DMControl frames: reference = dm_control's rendering (MSAA, shadows, reflections); "
+                     "fast = without them (~5-6x cheaper on a CPU renderer, other images)"),
+    "episodic": (_ENV, "termination head and termination-aware targets and planning",
+                 "none: on where the task can terminate"),
+    "num_envs": (_ENV, "collect from N environments (seeds seed+i) with one batched planning call per step"),
+    "vector_backend": (_ENV, "num_envs in this process (sync) or one subprocess each (async, for slow simulators)"),
+    # model
+    "model_size": (_MODEL, "parameter count in millions; sets the architecture keys below (explicit keys win)",
+                   "none: the architecture keys as given, by default the 5M model"),
+    "num_enc_layers": (_MODEL, "encoder layers (state observations)"),
+    "enc_dim": (_MODEL, "encoder hidden width"),
+    "num_channels": (_MODEL, "conv encoder channels (obs=rgb; latent_dim must be num_channels x 16)"),
+    "mlp_dim": (_MODEL, "hidden width of dynamics, reward, termination, policy and Q networks"),
+    "latent_dim": (_MODEL, "latent state size"),
+    "task_dim": (_MODEL, "multitask: task embedding size (the reference rule applies: 96 for mt80 and sizes 1/317, "
+                         "else 64)"),
+    "num_q": (_MODEL, "Q-functions in the ensemble, at least 2 (targets use the minimum of two random ones)"),
+    "dropout": (_MODEL, "dropout in the Q-functions' first layer"),
+    "simnorm_dim": (_MODEL, "SimNorm group size of the latent state"),
+    "num_bins": (_MODEL, "bins of the two-hot reward and value regression (at least 2)"),
+    "vmin": (_MODEL, "lowest bin of the two-hot regression (symlog space)"),
+    "vmax": (_MODEL, "highest bin of the two-hot regression (symlog space)"),
+    "log_std_min": (_MODEL, "policy log-std lower bound"),
+    "log_std_max": (_MODEL, "policy log-std upper bound"),
+    # planning
+    "mpc": (_PLAN, "plan with MPPI (true) or act with the policy prior alone (false)"),
+    "iterations": (_PLAN, "MPPI iterations (+2 for action spaces with 20 or more dimensions)"),
+    "num_samples": (_PLAN, "MPPI trajectories per iteration, policy trajectories included"),
+    "num_elites": (_PLAN, "elite trajectories that update the sampling distribution"),
+    "num_pi_trajs": (_PLAN, "trajectories sampled from the policy prior"),
+    "horizon": (_PLAN, "planning horizon, also the length of the training sub-trajectories"),
+    "min_std": (_PLAN, "lower bound of the MPPI standard deviation"),
+    "max_std": (_PLAN, "upper bound and initial value of the MPPI standard deviation"),
+    "temperature": (_PLAN, "MPPI weighting exp(temperature x (value - max value))"),
+    # optimization
+    "steps": (_OPT, "agent steps of online training (frames = steps x action repeat); updates when offline"),
+    "batch_size": (_OPT, "sub-trajectories per update (task sets: 1024 unless given)"),
+    "reward_coef": (_OPT, "weight of the reward loss"),
+    "value_coef": (_OPT, "weight of the value (Q) loss"),
+    "termination_coef": (_OPT, "weight of the termination loss (episodic)"),
+    "consistency_coef": (_OPT, "weight of the latent consistency loss"),
+    "rho": (_OPT, "temporal decay of the loss weights over the horizon"),
+    "lr": (_OPT, "Adam learning rate of the world model and the policy"),
+    "enc_lr_scale": (_OPT, "encoder learning rate = lr x enc_lr_scale"),
+    "grad_clip_norm": (_OPT, "gradient norm clip (world model and policy separately)"),
+    "tau": (_OPT, "Polyak rate of the target Q-functions and of the Q scale"),
+    "discount_denom": (_OPT, "discount heuristic: gamma = (L/denom - 1) / (L/denom), L the episode length"),
+    "discount_min": (_OPT, "lower clip of the discount heuristic"),
+    "discount_max": (_OPT, "upper clip of the discount heuristic"),
+    "buffer_size": (_OPT, "replay capacity in transitions (capped by steps)"),
+    "seed_steps": (_OPT, "agent steps of random actions before the first update",
+                   "none: max(1000, 5 x episode length)"),
+    "buffer_sampling": (_OPT, "trajectory = the reference's (episode, then start); window = uniform over windows"),
+    "entropy_coef": (_OPT, "weight of the policy entropy bonus"),
+    "entropy": (_OPT, "entropy term: reference (published code), squashed (-log pi of the squashed policy), paper"),
+    # evaluation and logging
+    "checkpoint": (_EVAL, "evaluate: the checkpoint file (ours or an official one)"),
+    "eval_episodes": (_EVAL, "episodes per evaluation (per task for task sets); 0 = no evaluation"),
+    "eval_freq": (_EVAL, "agent steps between evaluations (updates when offline)"),
+    "final_eval_episodes": (_EVAL, "episodes of the evaluation at the last step", "none: eval_episodes"),
+    "eval_noise": (_EVAL, "keep exploration noise in evaluation (the reference evaluate.py quirk)"),
+    "save_video": (_EVAL, "mp4 of the first episode of every evaluation in <run dir>/videos (and TensorBoard/W&B)"),
+    "save_csv": (_EVAL, "write eval.csv and train.csv"),
+    "save_agent": (_EVAL, "write checkpoints (models/checkpoint.pt, models/final.pt)"),
+    "tensorboard": (_EVAL, "TensorBoard logs in <run dir>/tb"),
+    "progress": (_EVAL, "progress lines with ETA (training, evaluation, dataset loading)"),
+    "wandb_project": (_EVAL, "Weights & Biases project (W&B logging is on when this is set)"),
+    "wandb_entity": (_EVAL, "Weights & Biases entity"),
+    "wandb_silent": (_EVAL, "silence W&B's console output"),
+    "enable_wandb": (_EVAL, "allow W&B logging (needs wandb_project too)"),
+    "exp_name": (_EVAL, "experiment name, part of the run dir and the W&B group"),
+    "work_dir": (_EVAL, "run dir", "none: logs/<task>/<seed>/<exp_name>"),
+    # fast paths
+    "device": (_FAST, "torch device; auto = CUDA when available, else the CPU"),
+    "compile": (_FAST, "torch.compile of planning and the update losses (first compile 1-3 min, cached)",
+                "auto: true on a CPU, false on a GPU"),
+    "dtype": (_FAST, "compute dtype; bfloat16 = autocast with float32 weights; auto = bfloat16 on a CPU with bf16 "
+                     "instructions when compiling, else float32"),
+    "fused_kernels": (_FAST, "our C++ LayerNorm+Mish/SimNorm kernels on the CPU (built once, ~10 s)",
+                      "auto: on with compile on an AVX-512/AVX2 CPU"),
+    # multitask
+    "data_dir": (_MT, "task sets: folder of the dataset's *.pt chunks (offline training)"),
+    "eval_tasks": (_MT, "task sets: comma-separated names or ids of the tasks to evaluate", "none: all"),
+    "finetune": (_MT, "finetune this multitask checkpoint online on task"),
+    "finetune_task": (_MT, "finetune: the set's task whose embedding initialises the new task's",
+                      "none: random"),
+    "finetune_set": (_MT, "finetune: the set the model was trained on", "none: read from the checkpoint"),
+    # run control
+    "seed": (_RUN, "random seed (environments, networks, sampling)"),
+    "resume": (_RUN, "continue from <run dir>/models/checkpoint.pt"),
+    "checkpoint_freq": (_RUN, "agent steps between checkpoints (also written on Ctrl-C / SIGTERM)",
+                        "none: eval_freq"),
+    "save_buffer": (_RUN, "keep the replay buffer on disk in <run dir>/buffer, appended as episodes end (exact "
+                          "resume); false: in memory only, a resumed run starts from an empty buffer"),
+    "nonfinite": (_RUN, "a NaN/inf observation, reward or action from the environment: error (stop, naming task, "
+                        "episode and step) or skip_episode (drop that episode with a warning)"),
+}
 
 _ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")
 _NONE = {"none", "null", "???", "~", ""}

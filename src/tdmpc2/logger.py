@@ -23,6 +23,47 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _fmt_duration(seconds: float) -> str:
+    """HH:MM:SS, or -- when unknown (no rate yet) or beyond ten days."""
+    return time.strftime("%H:%M:%S", time.gmtime(seconds)) if 0 <= seconds < 8.64e5 else "--"
+
+
+_NOTED: set[str] = set()
+
+
+def note_once(key: str, message: str) -> None:
+    """Print ``message`` to stderr the first time ``key`` is noted in this process (e.g. the first compile)."""
+    if key in _NOTED:
+        return
+    _NOTED.add(key)
+    print(message, file=sys.stderr, flush=True)
+
+
+class CountProgress:
+    """Progress over a known number of items that each take a while (evaluation episodes, dataset chunks): one line
+    per finished item on stderr, with the elapsed time and an ETA from the mean time per item so far.
+
+    ``tdmpc2 evaluate`` prints ``eval episode 3/10 | return 812.3 | 41 s | ETA 00:04:48``; nothing when
+    ``enabled`` is false (``progress=false``).
+    """
+
+    def __init__(self, total: int, what: str, enabled: bool = True) -> None:
+        self.total, self.what, self.enabled = total, what, enabled
+        self._t0 = time.time()
+
+    def update(self, done: int, detail: str = "") -> str:
+        """Report that ``done`` of ``total`` items are finished; returns the line (printed when enabled)."""
+        elapsed = time.time() - self._t0
+        eta = elapsed / done * (self.total - done) if done > 0 else -1.0
+        line = f"{self.what} {done}/{self.total}" + (f" | {detail}" if detail else "") + \
+            f" | {elapsed:.0f} s | ETA {_fmt_duration(eta)}"
+        if self.enabled:
+            if sys.stderr.isatty():
+                sys.stderr.write("\r\033[K")
+            print(line, file=sys.stderr, flush=True)
+        return line
+
+
 class CSVLog:
     """An append-only CSV file. Rows are appended and flushed one by one; a row cut short by a crash is dropped
     when the file is reopened, and on resume rows after the resumed step are dropped (they will be produced
@@ -68,8 +109,11 @@ class Logger:
     loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B."""
 
     def __init__(self, cfg, run_dir: Path, total_steps: int, action_repeat: int, resume_step: int | None = None,
-                 unit: str = "agent steps"):
+                 unit: str = "agent steps", has_success: bool = True):
         self.cfg = cfg
+        # Whether the domain reports success (Meta-World, MyoSuite, ManiSkill): only then does the console table
+        # have a success column (eval.csv keeps its columns either way).
+        self.has_success = has_success
         self.unit = unit  # what ``step`` counts in progress lines (offline: updates)
         self.run_dir = run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -131,10 +175,37 @@ class Logger:
         self._clear_progress()
         cols = [("frames", "step"), ("agent steps", "agent_step"), ("episode", "episode"),
                 ("reward", "episode_reward"), ("success", "episode_success"), ("time (s)", "elapsed_time")]
+        if not self.has_success:
+            cols.remove(("success", "episode_success"))
         if not self._header_printed:
             print("eval | " + " | ".join(f"{c:>11}" for c, _ in cols), flush=True)
             self._header_printed = True
         print("eval | " + " | ".join(f"{_fmt(row[k]):>11}" for _, k in cols), flush=True)
+
+    def log_video(self, frames: list, path: Path, step: int, fps: int = 15, tag: str = "eval/video") -> None:
+        """An evaluation video, already written to ``path`` (mp4), also to TensorBoard and W&B when enabled.
+
+        TensorBoard gets an animated GIF in its Images tab (what ``SummaryWriter.add_video`` writes, encoded here
+        with imageio rather than moviepy), at half the resolution and at most 250 frames to keep event files
+        small; W&B gets the mp4 file itself. ``step`` is in the unit of the other metrics (frames; offline:
+        iterations).
+        """
+        if self._tb is not None and frames:
+            import imageio.v2 as imageio
+            import numpy as np
+            from tensorboard.compat.proto.summary_pb2 import Summary
+
+            stride = max(1, -(-len(frames) // 250))
+            small = [np.ascontiguousarray(np.asarray(f)[::2, ::2, :3]) for f in frames[::stride]]
+            buf = io.BytesIO()
+            imageio.mimsave(buf, small, format="GIF", duration=1000 * stride / fps, loop=0)
+            h, w = small[0].shape[:2]
+            image = Summary.Image(height=h, width=w, colorspace=3, encoded_image_string=buf.getvalue())
+            self._tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+        if self._wandb is not None:
+            import wandb
+
+            self._wandb.log({tag: wandb.Video(str(path), fps=fps, format="mp4")}, step=step)
 
     def log_train(self, metrics: dict[str, Any]) -> None:
         row = {"step": metrics["agent_step"] * self.action_repeat, **metrics}
@@ -165,8 +236,7 @@ class Logger:
             return
         self._last_progress = now
         rate = (step - self._progress_start_step) / max(now - self._progress_t0, 1e-9)
-        eta = (self.total_steps - step) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 8.64e5 else "--"
+        eta_s = _fmt_duration((self.total_steps - step) / rate if rate > 0 else -1.0)
         pct = 100.0 * step / max(self.total_steps, 1)
         line = f"step {step:,}/{self.total_steps:,} ({pct:.1f}%) | {rate:.2f} {self.unit}/s | ETA {eta_s} {extra}"
         if tty:

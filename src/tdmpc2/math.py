@@ -33,7 +33,9 @@ def two_hot(x: torch.Tensor, num_bins: int, vmin: float, vmax: float) -> torch.T
     bin_size = (vmax - vmin) / (num_bins - 1)
     s = symlog(x).clamp(vmin, vmax)
     pos = (s - vmin) / bin_size
-    idx = pos.floor().clamp(max=num_bins - 1)
+    # NaN (a NaN reward or TD target) would become an out-of-range index and crash the scatter (CPU) or assert on
+    # the device: index bin 0 instead and let the NaN flow into the loss, where the trainer's check names it.
+    idx = torch.nan_to_num(pos.floor(), nan=0.0).clamp(0, num_bins - 1)
     off = pos - idx
     idx = idx.long()
     out = torch.zeros(*x.shape[:-1], num_bins, device=x.device, dtype=x.dtype)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import glob
 import json
-import signal
 import time
 from pathlib import Path
 
@@ -26,8 +25,17 @@ from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError
 from .envs import MissingExtraError, make_env
-from .logger import CSVLog, Logger
-from .trainer import TrainResult, _metric_means, _raise_interrupt, evaluate_tasks, normalized_score, set_seed
+from .logger import CountProgress, CSVLog, Logger
+from .stop import StopRequest
+from .trainer import (
+    MetricSums,
+    NonFiniteError,
+    TrainResult,
+    _metric_means,
+    evaluate_tasks,
+    normalized_score,
+    set_seed,
+)
 
 DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
 NUM_CHUNKS = {"mt30": 4, "mt80": 20}
@@ -77,7 +85,11 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in KEYS}
     rows = 0
     T = None
-    for f in files:
+    # mt80 is 20 chunks of several GB: loading takes minutes, so each chunk gets a progress line with an ETA.
+    progress = CountProgress(len(files), "loading dataset chunk", enabled=cfg.progress)
+    progress.update(0, f"{len(files)} files in {data_dir}")
+    loaded = 0.0  # GiB kept in memory so far
+    for done, f in enumerate(files, 1):
         chunk = load_chunk(f)
         n, t = chunk["reward"].shape[:2]
         if T is None:
@@ -108,6 +120,8 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
         term = chunk.get("terminated")
         parts["terminated"].append(term.float() if term is not None else torch.zeros(n, t))
         rows += n
+        loaded += sum(v[-1].element_size() * v[-1].nelement() for v in parts.values()) / 2**30
+        progress.update(done, f"{Path(f).name}: {rows:,} rows, {loaded:.2f} GiB so far")
         if max_rows is not None and rows >= max_rows:
             break
     # One concatenation per key, freeing the chunks as it goes (peak memory: the data plus one key's copy).
@@ -135,15 +149,21 @@ class OfflineTrainer:
     metrics every ``eval_freq`` updates, at most every 1,000); checkpoints ``models/<iteration>.pt`` at every
     evaluation after the first (as the reference) and ``models/checkpoint.pt`` for ``resume=true``; the final model
     is ``models/final.pt``. The reference logs the latest single update's metrics; we log their means.
+
+    SIGINT/SIGTERM (see :mod:`tdmpc2.stop`) stop after the update or evaluation episode in progress with a
+    checkpoint (an evaluation cut short runs again on resume). A non-finite loss or gradient norm (checked at
+    every log row and before every checkpoint) stops the run with :class:`~tdmpc2.trainer.NonFiniteError`
+    without saving, so the last good checkpoint is kept.
     """
 
-    def __init__(self, cfg: Config, max_rows: int | None = None) -> None:
+    def __init__(self, cfg: Config, max_rows: int | None = None, stop: StopRequest | None = None) -> None:
         if not cfg.multitask:
             raise ConfigError(f"offline training is for the task sets mt30 and mt80, not task={cfg.task}")
         if cfg.data_dir is None:
             raise ConfigError(f"task={cfg.task} trains offline from its dataset: give data_dir=PATH "
                               f"({download_hint(cfg.task, 'PATH')})")
         self.cfg = cfg = resolve_fast_path(cfg)
+        self.stop = stop if stop is not None else StopRequest()
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
         set_seed(cfg.seed)
@@ -154,9 +174,11 @@ class OfflineTrainer:
         self.step = 0
         self.evals: list[dict] = []
         self.elapsed_before = 0.0
-        resumed = cfg.resume and self.ckpt_path.is_file()
+        resumed = cfg.resume and ckpt_io.checkpoint_exists(self.ckpt_path)
+        self._t0 = time.time()
+        notes: list[str] = []
         if resumed:
-            self._restore()
+            notes = self._restore()
         # The Logger serves the progress line and TensorBoard/W&B; the CSVs here have their own columns.
         self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates")
         ckpt_io.atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n",
@@ -171,6 +193,8 @@ class OfflineTrainer:
         self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
                          f"transitions; batch_size={cfg.batch_size}"
                          + (f"; resumed at update {self.step:,}" if resumed else ""))
+        for note in notes:
+            self.logger.info(note)
 
     # -- checkpoints -----------------------------------------------------------------------------------------
     def _state(self, step: int) -> dict:
@@ -178,20 +202,34 @@ class OfflineTrainer:
                 "elapsed": self.elapsed_before + time.time() - self._t0}
 
     def _save(self, step: int, *also: str) -> None:
-        """models/checkpoint.pt (for resume), and the same checkpoint under the names ``also``."""
+        """models/checkpoint.pt (for resume; the one before is kept as checkpoint.prev.pt), and the same checkpoint
+        under the names ``also``. Refused when an update since the last check was non-finite."""
+        self._check_updates(step)
         state = ckpt_io.make_checkpoint(self.agent, self._state(step))
-        for path in (self.ckpt_path, *(self.run_dir / "models" / name for name in also)):
+        ckpt_io.save_rotating(state, self.ckpt_path)
+        for path in (self.run_dir / "models" / name for name in also):
             ckpt_io.atomic_save(state, path)
 
-    def _restore(self) -> None:
-        ckpt = ckpt_io.load_file(self.ckpt_path)
+    def _check_updates(self, step: int) -> None:
+        bad = self.agent.nonfinite_updates()
+        if bad:
+            last = f"; the last good checkpoint is {self.ckpt_path}" if self.ckpt_path.is_file() else ""
+            raise NonFiniteError(f"{self.cfg.task}: non-finite {', '.join(bad)} in an update before update "
+                                 f"{step:,}; the run stops without saving{last}. Lower lr or check the dataset")
+
+    def _restore(self) -> list[str]:
+        ckpt, _, notes = ckpt_io.load_latest(self.ckpt_path)
         ckpt_io.check_compatible(ckpt, self.cfg, self.agent.model)
+        changes = ckpt_io.changed_settings(ckpt.get("config") or {}, self.cfg)
+        if changes:
+            notes.append("note: settings changed since the checkpoint: " + "; ".join(changes))
         self.agent.load_state_dict(ckpt["agent"])
         t = ckpt["trainer"]
         self.step, self.evals, self.elapsed_before = t["step"], list(t["evals"]), t["elapsed"]
         ckpt_io.set_rng_state(ckpt["rng"])
         # The dataset is reloaded from data_dir; only the sampling stream continues from a fresh seed per resume.
         self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step])
+        return notes
 
     # -- logging ---------------------------------------------------------------------------------------------
     def _log(self, name: str, row: dict, step: int) -> None:
@@ -199,10 +237,15 @@ class OfflineTrainer:
             self.csv[name].append(row)
         self.logger.log("pretrain" if name == "eval" else name, row, step)
 
-    def _eval(self, step: int) -> None:
+    def _eval(self, step: int) -> bool:
+        """Evaluate and log; False when a stop cut it short (not recorded: it runs again on resume)."""
         if self.cfg.eval_episodes == 0:
-            return
-        out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids, seed=self.cfg.seed)
+            return True
+        video: list | None = [] if self.cfg.save_video else None  # the first episode of the first task
+        out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids, seed=self.cfg.seed,
+                             video=video, stop=self.stop)
+        if out["stopped"]:
+            return False
         row: dict = {"iteration": step, "normalized_score": out["normalized_score"]}
         for name, r in out["tasks"].items():
             row[f"episode_reward+{name}"] = r["episode_reward"]
@@ -213,45 +256,58 @@ class OfflineTrainer:
         self._log("eval", row, step)
         self.logger.info(f"eval | iteration {step:,} | normalized score {out['normalized_score']:.2f} over "
                          f"{len(out['tasks'])} tasks | {row['elapsed_time']:.0f} s")
+        if video:
+            from .video import save_video
+
+            first = next(iter(out["tasks"]))
+            path = save_video(video, self.run_dir / "videos" / f"eval_{step}_{first}.mp4")
+            self.logger.log_video(video, path, step)
+        return True
 
     # -- loop ------------------------------------------------------------------------------------------------
     def train(self) -> TrainResult:
-        cfg, agent = self.cfg, self.agent
+        cfg, agent, stop = self.cfg, self.agent, self.stop
         self._t0 = time.time()
-        prev_handler = signal.getsignal(signal.SIGTERM)
-        signal.signal(signal.SIGTERM, _raise_interrupt)
-        metrics: list[dict[str, torch.Tensor]] = []
+        metrics = MetricSums()
         log_every = min(cfg.eval_freq, 1000)
         step = self.step
-        interrupted = False
+        forced = False
         try:
-            while step < cfg.steps:
-                if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
-                    self._eval(step)
-                    if step > 0 and cfg.save_agent:
-                        self._save(step, f"{step}.pt")
-                metrics.append(agent.update(self.buffer.sample()))
-                step += 1
-                if step % log_every == 0:
-                    row = {"iteration": step, **_metric_means(metrics),
-                           "elapsed_time": self.elapsed_before + time.time() - self._t0}
-                    metrics = []
-                    self._log("train", row, step)
-                self.logger.progress(step)
-        except KeyboardInterrupt:
-            interrupted = True
-            if cfg.save_agent:
-                self._save(step)
-            self.logger.info(f"\ninterrupted at update {step:,}; checkpoint written: rerun the same command with "
-                             "resume=true to continue")
-        except BaseException:
-            self.logger.close()
-            raise
-        finally:
-            signal.signal(signal.SIGTERM, prev_handler)
+            with stop.handle_signals():
+                while step < cfg.steps and not stop:
+                    if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
+                        if not self._eval(step):
+                            break  # stopped during the evaluation: it runs again on resume
+                        if step > 0 and cfg.save_agent:
+                            self._save(step, f"{step}.pt")
+                    metrics.append(agent.update(self.buffer.sample()))
+                    step += 1
+                    if step % log_every == 0:
+                        row = {"iteration": step, **_metric_means(metrics),
+                               "elapsed_time": self.elapsed_before + time.time() - self._t0}
+                        metrics.clear()
+                        self._check_updates(step)
+                        self._log("train", row, step)
+                    self.logger.progress(step)
+                if stop:
+                    # A safe point: the update or evaluation episode in progress has completed.
+                    if cfg.save_agent:
+                        self._save(step)
+                    saved = f"checkpoint {self.ckpt_path} written; " if cfg.save_agent else ""
+                    self.logger.info(f"stopped ({stop.reason}) at update {step:,}; {saved}rerun the same command "
+                                     "with resume=true to continue")
+        except BaseException as e:
+            # A second signal stops at once (KeyboardInterrupt, or what it surfaced as inside compiled code).
+            if not (isinstance(e, KeyboardInterrupt) or stop.forced):
+                self.logger.close()
+                raise
+            forced = True
+            self.logger.info(f"\nstopped at once at update {step:,}; nothing saved now: rerun the same command with "
+                             "resume=true to continue from the last checkpoint")
+        interrupted = bool(stop) or forced
         if not interrupted and cfg.save_agent:
             self._save(step, "final.pt")
         self.env.close()
         self.logger.close()
         (self.run_dir / "evals.json").write_text(json.dumps(self.evals, indent=1))
-        return TrainResult(agent, step, step, 0, self.evals, self.run_dir, interrupted)
+        return TrainResult(agent, step, step, 0, self.evals, self.run_dir, interrupted, forced)

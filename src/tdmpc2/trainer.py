@@ -3,8 +3,8 @@ logging, checkpoints and resume."""
 
 from __future__ import annotations
 
+import math
 import random
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +19,7 @@ from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
 from .envs.vector import make_vector_env
 from .logger import Logger
+from .stop import StopRequest
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -46,19 +47,50 @@ class TrainResult:
     episodes: int
     evals: list[dict] = field(default_factory=list)
     run_dir: Path | None = None
-    interrupted: bool = False
+    interrupted: bool = False  # stopped by a signal (or StopRequest.request) before the end
+    forced: bool = False  # stopped at once by a second signal: nothing was saved at that moment
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN or infinity from an environment (observation, reward, action) or in an update (loss, gradient)."""
+
+
+def reset_seed(env_seed: int, k: int) -> int:
+    """Seed of the ``k``-th reset (0-based) of the training env built with ``env_seed``. The first is
+    ``env_seed`` itself (as before); every later one is derived from (env_seed, k) rather than continuing the env's
+    RNG, so a resumed run resets its envs exactly as an uninterrupted run does."""
+    if k == 0:
+        return env_seed
+    return int(np.random.SeedSequence([env_seed, k]).generate_state(1)[0])
+
+
+def nonfinite_parts(obs, reward=0.0) -> list[str]:
+    """Which of an env step's observation and reward are not finite (NumPy on the host: no device sync)."""
+    bad = []
+    o = np.asarray(obs)
+    if o.dtype.kind in "fc" and not np.isfinite(o).all():
+        bad.append("observation")
+    if not math.isfinite(float(reward)):
+        bad.append("reward")
+    return bad
 
 
 def evaluate(
-    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None
+    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None,
+    stop: StopRequest | None = None, on_episode=None,
 ) -> dict:
-    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length.
-    If ``video`` is a list, the frames of the first episode are appended to it. ``task``: the task id within a
-    multitask set (the env is reset to that task and the agent is conditioned on it)."""
+    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
+    ``episodes``, the number run. If ``video`` is a list, the frames of the first episode are appended to it.
+    ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
+    it). ``stop``: when it is set, no further episode starts (the result then has fewer than ``episodes``).
+    ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
+    progress output."""
     rewards, successes, lengths = [], [], []
     options = {"task": task} if task is not None else None
     task_t = torch.tensor([task]) if task is not None else None
     for i in range(episodes):
+        if stop:
+            break
         obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
         done, ep_reward, t = False, 0.0, 0
         while not done:
@@ -72,10 +104,14 @@ def evaluate(
         rewards.append(ep_reward)
         successes.append(float(info.get("success", 0.0)))
         lengths.append(t)
+        if on_episode is not None:
+            on_episode(i, {"episode_reward": ep_reward, "episode_success": successes[-1], "episode_length": t})
+    mean = (lambda v: float(np.mean(v))) if rewards else (lambda v: float("nan"))
     return {
-        "episode_reward": float(np.mean(rewards)),
-        "episode_success": float(np.mean(successes)),
-        "episode_length": float(np.mean(lengths)),
+        "episode_reward": mean(rewards),
+        "episode_success": mean(successes),
+        "episode_length": mean(lengths),
+        "episodes": len(rewards),
     }
 
 
@@ -87,7 +123,7 @@ def normalized_score(task: str, result: dict) -> float:
 
 def evaluate_tasks(
     agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
-    on_task=None, batched: bool = True,
+    on_task=None, batched: bool = True, stop: StopRequest | None = None, video: list | None = None,
 ) -> dict:
     """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
 
@@ -96,14 +132,19 @@ def evaluate_tasks(
     30 x 500 + 50 x 100), episode ``e`` of every task reset with seed ``seed + e`` as in :func:`evaluate`. With
     ``batched=False`` the tasks are evaluated one after another by :func:`evaluate`.
 
-    Returns ``{"tasks": {name: result}, "normalized_score": mean score}``; ``on_task(name, result)`` is called
-    as tasks finish (for progress output).
+    Returns ``{"tasks": {name: result}, "normalized_score": mean score, "stopped": bool}``; ``on_task(name,
+    result)`` is called as tasks finish (for progress output). ``stop``: once set, no further episode (round)
+    starts; ``stopped`` says whether the evaluation was cut short (its results then cover fewer episodes or tasks).
+    ``video``: if a list, the frames of the first episode of the first task of ``tasks`` are appended to it.
     """
     ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
     results: dict[str, dict] = {}
     if not batched:
         for i in ids:
-            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i)
+            if stop:
+                break
+            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i, stop=stop,
+                                             video=video if i == ids[0] else None)
             if on_task is not None:
                 on_task(env.tasks[i], results[env.tasks[i]])
     else:
@@ -111,30 +152,40 @@ def evaluate_tasks(
         for i in ids:
             groups.setdefault(env.spec_of(i).episode_length, []).append(i)
         for group in groups.values():
-            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed)
+            if stop:
+                break
+            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed, stop,
+                                              video=video if ids[0] in group else None)
             for i in group:
                 results[env.tasks[i]] = per_task[i]
                 if on_task is not None:
                     on_task(env.tasks[i], per_task[i])
-        results = {env.tasks[i]: results[env.tasks[i]] for i in ids}  # in the order asked for
-    score = float(np.mean([normalized_score(n, r) for n, r in results.items()]))
-    return {"tasks": results, "normalized_score": score}
+        results = {env.tasks[i]: results[env.tasks[i]] for i in ids if env.tasks[i] in results}  # in the order asked
+    stopped = len(results) < len(ids) or any(r["episodes"] < episodes for r in results.values())
+    score = float(np.mean([normalized_score(n, r) for n, r in results.items()])) if results else float("nan")
+    return {"tasks": results, "normalized_score": score, "stopped": stopped}
 
 
-def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None) -> dict[int, dict]:
+def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None,
+                           stop: StopRequest | None = None, video: list | None = None) -> dict[int, dict]:
     """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
     one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
-    ignored) so the batch shape, and with it any compiled graph, stays the same."""
+    ignored) so the batch shape, and with it any compiled graph, stays the same. ``video``: a list that receives
+    the frames of the first episode of ``ids[0]``."""
     n = len(ids)
     subs = [env.env(i) for i in ids]
     task = torch.tensor(ids)
     stats = {i: {"r": [], "s": [], "l": []} for i in ids}
     for e in range(episodes):
+        if stop:
+            break
         obs = [env.pad(sub.reset(seed=None if seed is None else seed + e)[0]) for sub in subs]
         done = [False] * n
         ret, length, success = [0.0] * n, [0] * n, [0.0] * n
         t = 0
         while not all(done):
+            if video is not None and e == 0 and not done[0]:
+                video.append(subs[0].unwrapped.render())
             batch = torch.from_numpy(np.stack(obs)).float()
             actions = agent.act(batch, t0=t == 0, eval_mode=True, task=task)
             for j, (i, sub) in enumerate(zip(ids, subs, strict=True)):
@@ -151,8 +202,9 @@ def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, se
             stats[i]["r"].append(ret[j])
             stats[i]["s"].append(success[j])
             stats[i]["l"].append(length[j])
-    return {i: {"episode_reward": float(np.mean(v["r"])), "episode_success": float(np.mean(v["s"])),
-                "episode_length": float(np.mean(v["l"]))} for i, v in stats.items()}
+    mean = (lambda v: float(np.mean(v)) if v else float("nan"))
+    return {i: {"episode_reward": mean(v["r"]), "episode_success": mean(v["s"]), "episode_length": mean(v["l"]),
+                "episodes": len(v["r"])} for i, v in stats.items()}
 
 
 class _EnvSlot:
@@ -191,7 +243,7 @@ class OnlineTrainer:
     (inclusive), then ``seed_steps`` updates at once, then one update per agent step (UTD 1 per agent step);
     episodes enter the buffer when they end; evaluation runs at the first episode boundary at or after every
     ``eval_freq`` agent steps (step 0 included). Checkpoints are written at episode boundaries every
-    ``checkpoint_freq`` agent steps and on Ctrl-C.
+    ``checkpoint_freq`` agent steps and when the run is stopped.
 
     With ``num_envs=N > 1`` (``vector_backend`` sync or async, see :mod:`tdmpc2.envs.vector`), env ``i`` is seeded
     with ``seed + i`` and every vector step plans for all N observations in ONE batched ``agent.act`` call (``t0``
@@ -211,16 +263,28 @@ class OnlineTrainer:
       starts; an evaluation due at the last multiple of ``eval_freq`` runs after the loop if no vector step
       started at or after it.
 
-    Checkpoints with N > 1: the envs are never all between episodes, so a checkpoint at agent step ``s`` (a vector
-    step start, the first at or after each ``checkpoint_freq``, and on Ctrl-C the start of the interrupted vector
-    step) stores every episode finished by ``s`` and drops the episodes in progress; ``step``, updates, evals and
-    logs are all those at ``s`` (nothing rewinds, so UTD and logs stay exact across a resume) and the transitions
-    of the dropped partial episodes, counted in ``s`` but not stored, are recorded as ``unstored_steps``. A resumed
-    run resets every env. (With one env, a Ctrl-C checkpoint instead rewinds to the start of the interrupted
-    episode, as before; that is consistent there because nothing is logged mid-episode.)
+    Periodic checkpoints with N > 1: the envs are never all between episodes, so a checkpoint at agent step ``s``
+    (a vector step start, the first at or after each ``checkpoint_freq``) stores every episode finished by ``s``
+    and drops the episodes in progress; ``step``, updates, evals and logs are all those at ``s`` and the
+    transitions of the dropped partial episodes, counted in ``s`` but not stored, are recorded as
+    ``unstored_steps`` (lost only if the run is then killed).
+
+    Stopping (SIGINT, SIGTERM or ``self.stop.request()``; see :mod:`tdmpc2.stop`): the loop stops at its next safe
+    point (after the agent step, update or evaluation episode in progress), ends every episode in progress there
+    (stored as truncated, with its train.csv row, so nothing is dropped and every counter matches the buffer),
+    writes the checkpoint and returns. Updates still owed by a stopped agent step (e.g. during the ``seed_steps``
+    pretraining updates) are recorded as ``pending_updates`` and run first on resume; an evaluation cut short is
+    not recorded and runs again on resume. A resumed run resets its envs with the seeds an uninterrupted run would
+    use (:func:`reset_seed`); stopped at an episode boundary it continues exactly as the uninterrupted run.
+
+    Non-finite numbers (``nonfinite``): an env's NaN/inf observation, reward or (planned or random) action stops
+    the run with :class:`NonFiniteError` naming the task, episode and step, after a checkpoint of the state before
+    that step; ``nonfinite=skip_episode`` drops that episode with a warning instead. A non-finite loss or gradient
+    norm in an update (flagged on the device, read once per finished episode and before every checkpoint) stops
+    the run with :class:`NonFiniteError` and writes no checkpoint, so the last good one is kept.
     """
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, stop: StopRequest | None = None) -> None:
         if cfg.multitask:
             raise ConfigError(f"task={cfg.task} is a multitask set: online training is single-task; train it "
                               "offline from its dataset (tdmpc2.offline.OfflineTrainer, `tdmpc2 train` picks it)")
@@ -230,6 +294,7 @@ class OnlineTrainer:
 
         cfg, pretrained = resolve_finetune(cfg)  # finetune=PATH: a multitask model, finetuned on this task
         self.cfg = cfg
+        self.stop = stop if stop is not None else StopRequest()
         self.num_envs = cfg.num_envs
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
@@ -242,7 +307,13 @@ class OnlineTrainer:
         self.agent = TDMPC2(cfg, self.spec)
         # A task-conditioned agent (finetuning a multitask model) sees task id 0 throughout.
         self.task_ids = torch.zeros(self.num_envs, dtype=torch.long) if self.spec.multitask else None
-        if pretrained is not None and not (cfg.resume and self.ckpt_path.is_file()):
+        # Finetuning: the env takes the set's padded action size; entries beyond the task's own are zero in every
+        # action that is stepped and stored (the model masks its own; the seed phase's random draws need it too).
+        self.action_mask = None
+        if self.spec.multitask:
+            self.action_mask = (torch.arange(self.spec.action_dim) < self.spec.action_dims[0]).float()
+        resuming = cfg.resume and ckpt_io.checkpoint_exists(self.ckpt_path)
+        if pretrained is not None and not resuming:
             from .finetune import load_pretrained
 
             load_pretrained(self.agent.model, pretrained, cfg)
@@ -252,24 +323,29 @@ class OnlineTrainer:
         L = self.spec.episode_length
         transitions = min(cfg.buffer_size, cfg.steps + 1)
         capacity = transitions + transitions // L + 2 * (L + 1)
-        self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=cfg.seed)
+        # save_buffer: the buffer's rows live in memory-mapped files of the run folder, written as episodes end.
+        store = self.run_dir / "buffer" if cfg.save_buffer and cfg.save_agent else None
+        self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=cfg.seed,
+                                   store=store)
         self.step = 0
         self.episodes = 0
         self.num_updates = 0
+        self.pending_updates = 0  # owed by the last agent step of a stopped run; done first on resume
+        self.env_resets: list[int] | None = [0] * self.num_envs  # resets of each env so far (None: old checkpoint)
         self.elapsed_before = 0.0  # wall time of earlier (resumed) segments
         self.evals: list[dict] = []
+        self._t0 = time.time()
         resume_step = None
-        self._fast_path_changes: list[str] = []  # compile/dtype that differ from a restored checkpoint's run
-        if cfg.resume and self.ckpt_path.is_file():
-            resume_step = self._restore(self.ckpt_path)
-        self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step)
+        notes: list[str] = []  # said once the logger exists
+        if resuming:
+            resume_step, notes = self._restore(self.ckpt_path)
+        self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step,
+                             has_success=self.spec.has_success)
         if resume_step is not None:
-            self.logger.info(f"resumed from {self.ckpt_path} at agent step {self.step:,} "
+            self.logger.info(f"resumed from {self._resumed_from} at agent step {self.step:,} "
                              f"({self.num_updates:,} updates, {self.buffer.num_stored_episodes} stored episodes)")
-            if self._fast_path_changes:
-                changes = ", ".join(self._fast_path_changes)
-                self.logger.info(f"note: the checkpoint's run used other numerics ({changes}); pass compile=... "
-                                 "dtype=... to continue with its settings")
+        for note in notes:
+            self.logger.info(note)
         if self.num_envs > 1:
             self.logger.info(f"collecting from {self.num_envs} {cfg.vector_backend} envs (seeds {cfg.seed}.."
                              f"{cfg.seed + self.num_envs - 1}); steps count agent steps over all envs")
@@ -284,59 +360,101 @@ class OnlineTrainer:
         return self.envs.envs[0]
 
     # -- checkpoints -----------------------------------------------------------------------------------------
+    def _action_rng(self) -> list | None:
+        """The seed-phase action samplers' RNG states (sync envs; async workers keep theirs)."""
+        envs = getattr(self.envs, "envs", None)
+        if envs is None:
+            return None
+        return [env.action_space.np_random.bit_generator.state for env in envs]
+
     def _trainer_state(self, step: int, unstored_steps: int = 0) -> dict:
         return {
             "step": step, "episodes": self.episodes, "num_updates": self.num_updates,
-            "elapsed": self.elapsed_before + time.time() - self._t0, "evals": self.evals,
+            "elapsed": self._elapsed(), "evals": self.evals,
             # With N > 1 envs: agent steps counted in `step` whose (partial) episodes the checkpoint drops.
             "num_envs": self.num_envs, "unstored_steps": unstored_steps,
+            "pending_updates": self.pending_updates, "env_resets": self.env_resets,
+            "action_rng": self._action_rng(),
         }
 
     def save(self, step: int, unstored_steps: int = 0) -> None:
+        """Write the resume checkpoint (the one before is kept as checkpoint.prev.pt). Refused (NonFiniteError)
+        when an update since the last check was non-finite: the last good checkpoint stays."""
+        self._check_updates(step)
         state = ckpt_io.make_checkpoint(
             self.agent, self._trainer_state(step, unstored_steps), self.buffer if self.cfg.save_buffer else None
         )
-        ckpt_io.atomic_save(state, self.ckpt_path)
+        ckpt_io.save_rotating(state, self.ckpt_path)
 
-    def _restore(self, path: Path) -> int:
-        ckpt = ckpt_io.load_file(path)
+    def _restore(self, path: Path) -> tuple[int, list[str]]:
+        ckpt, self._resumed_from, notes = ckpt_io.load_latest(path)
         ckpt_io.check_compatible(ckpt, self.cfg, self.agent.model)
         saved = ckpt.get("config") or {}
-        # Not an error (the weights fit either way), but worth saying: e.g. a run started with the float32 eager
-        # default of older versions resumes under compile/dtype=auto.
-        self._fast_path_changes = [f"{k}={saved[k]} -> {getattr(self.cfg, k)}"
-                                   for k in ("compile", "dtype", "fused_kernels")
-                                   if k in saved and saved[k] != getattr(self.cfg, k)]
+        changes = ckpt_io.changed_settings(saved, self.cfg)
+        # Not an error (the weights fit either way), but worth saying: e.g. a longer `steps`, another eval_freq,
+        # or a run started with the float32 eager default of older versions resuming under compile/dtype=auto.
+        if changes:
+            notes.append("note: settings changed since the checkpoint: " + "; ".join(changes))
         self.agent.load_state_dict(ckpt["agent"])
         t = ckpt["trainer"]
         self.step, self.episodes, self.num_updates = t["step"], t["episodes"], t["num_updates"]
         self.elapsed_before, self.evals = t["elapsed"], list(t["evals"])
+        self.pending_updates = t.get("pending_updates", 0)
+        resets = t.get("env_resets")
+        self.env_resets = list(resets) if resets is not None and len(resets) == self.num_envs else None
         if ckpt.get("buffer") is not None:
-            self.buffer.load_state_dict(ckpt["buffer"])
+            try:
+                self.buffer.load_state_dict(ckpt["buffer"])
+            except (FileNotFoundError, ValueError) as e:
+                notes.append(f"warning: {e}; learning restarts from an empty replay buffer")
+            if self.buffer.dropped_on_load:
+                notes.append(f"warning: {self.buffer.dropped_on_load} stored episodes were overwritten after the "
+                             "checkpoint (the run was killed): resuming without them")
+        elif self.num_updates > 0 or self.step > 0:
+            notes.append("warning: the checkpoint has no replay buffer (save_buffer=false): learning restarts from "
+                         "an empty buffer (updates wait for the first episode)")
+        rng = t.get("action_rng")
+        envs = getattr(self.envs, "envs", None)
+        if rng is not None and envs is not None and len(rng) == len(envs):
+            for env, state in zip(envs, rng, strict=True):
+                env.action_space.np_random.bit_generator.state = state
         ckpt_io.set_rng_state(ckpt["rng"])
-        return self.step
+        return self.step, notes
 
     # -- loop ------------------------------------------------------------------------------------------------
     def _elapsed(self) -> float:
         return self.elapsed_before + time.time() - self._t0
 
-    def _eval(self, step: int) -> None:
-        if self.cfg.eval_episodes == 0:
-            return
+    def _eval(self, step: int) -> bool:
+        """Evaluate at agent step ``step`` and log it; False when a stop cut it short (nothing is recorded then:
+        the resumed run evaluates this step again)."""
+        episodes = self.cfg.eval_episodes
+        if step >= self.cfg.steps and self.cfg.final_eval_episodes is not None:
+            episodes = self.cfg.final_eval_episodes
+        if episodes == 0:
+            return True
         video: list | None = [] if self.cfg.save_video else None
         # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
         # training envs, which are mid-episode when N > 1.
         warm_start = self.agent.plan_mean
-        metrics = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes, video=video,
-                           task=0 if self.task_ids is not None else None)
+        # Seeded by the step, so a resumed run evaluates on the same initial states as an uninterrupted one.
+        seed = int(np.random.SeedSequence([self.cfg.seed, 1_000_003, step]).generate_state(1)[0]) % 2**31
+        metrics = evaluate(self.agent, self.eval_env, episodes, seed=seed, video=video,
+                           task=0 if self.task_ids is not None else None, stop=self.stop)
         self.agent.plan_mean = warm_start
-        row = {"agent_step": step, "episode": self.episodes, **metrics, "elapsed_time": self._elapsed()}
+        if metrics.pop("episodes") < episodes:
+            return False
+        row = {"agent_step": step, "episode": self.episodes, **metrics, "eval_episodes": episodes,
+               "elapsed_time": self._elapsed()}
         self.evals.append(row)
         self.logger.log_eval(row)
         if video:
             from .video import save_video
 
-            save_video(video, self.run_dir / "videos" / f"eval_{step}.mp4")
+            path = save_video(video, self.run_dir / "videos" / f"eval_{step}.mp4")
+            # TensorBoard / W&B, at the eval row's step (environment frames)
+            self.logger.log_video(video, path, step * self.spec.action_repeat)
+        return True
 
     def _next_eval_step(self) -> int:
         """The first eval_freq multiple not yet evaluated (0 for a fresh run; after the last eval on resume)."""
@@ -364,94 +482,194 @@ class OnlineTrainer:
         """Agent steps before ``step`` in episodes not (yet) in the buffer: what a checkpoint at ``step`` drops."""
         return sum((step - s.start) // self.num_envs for s in slots if s.ep) if self.num_envs > 1 else 0
 
+    def _store_episodes(self, step: int, slots: list[_EnvSlot], which: list[int], metrics: MetricSums) -> None:
+        """Episodes of envs ``which`` into the buffer, each with its train.csv row (metrics: the updates since the
+        last row, emptied here)."""
+        means = _metric_means(metrics)
+        metrics.clear()
+        self._check_updates(step, means)
+        for i in which:
+            self.buffer.add(self._finish_episode(slots[i].ep))
+            slots[i].ep = {}
+            self.episodes += 1
+            self._log_episode(step, slots[i], means, env=i if self.num_envs > 1 else None)
+
+    def _check_updates(self, step: int, means: dict[str, float] | None = None) -> None:
+        """Raise NonFiniteError if an update since the last check had a non-finite loss or gradient norm (one host
+        sync; called once per stored episode batch and before every checkpoint)."""
+        bad = self.agent.nonfinite_updates()
+        if bad:
+            last = "" if not self.ckpt_path.is_file() else f"; the last good checkpoint is {self.ckpt_path}"
+            raise NonFiniteError(
+                f"task {self.cfg.task}: non-finite {', '.join(bad)} in an update before agent step {step:,} (update "
+                f"{self.num_updates:,} or earlier since the last check); the run stops without saving{last}. Lower "
+                "lr or check the environment's rewards and observations")
+
+    def _reset_seeds(self, ended: list[int]) -> list[int | None]:
+        cfg = self.cfg
+        if self.env_resets is None:  # resumed from a checkpoint of an earlier version: its seeding
+            self.env_resets = [0] * self.num_envs
+            return [cfg.seed + i + self.episodes for i in ended]
+        return [reset_seed(cfg.seed + i, self.env_resets[i]) for i in ended]
+
+    def _reset(self, ended: list[int], step: int, slots: list[_EnvSlot], metrics: MetricSums) -> None:
+        """Start the next episode of envs ``ended``. A non-finite first observation is an error, or with
+        nonfinite=skip_episode that episode is dropped and the env reset again (a few times at most)."""
+        todo = list(ended)
+        for _ in range(10):
+            seeds = self._reset_seeds(todo)
+            again = []
+            for i, obs in zip(todo, self.envs.reset(todo, seeds), strict=True):
+                self.env_resets[i] += 1
+                slots[i].begin(self._new_episode(obs), step)
+                if nonfinite_parts(obs):
+                    slots[i].t = -1  # reported as step 0: the reset
+                    self._nonfinite(step, slots, metrics, i, ["initial observation"])
+                    again.append(i)
+            if not again:
+                return
+            todo = again
+        raise NonFiniteError(f"task {self.cfg.task}: 10 resets in a row gave non-finite initial observations")
+
+    def _run_updates(self, n: int, metrics: MetricSums, slots: list[_EnvSlot]) -> int:
+        """Up to ``n`` updates, checking the stop flag between them (a safe point: an update is never half-applied);
+        returns how many are still owed. The first always runs, so an agent step with one update (one env after
+        the seed phase) stops after its update and the resumed run samples exactly what an uninterrupted one would;
+        a stop within a batch of updates (the seed_steps pretraining, N envs) leaves the rest owed."""
+        done = 0
+        while done < n and not (done and self.stop):
+            metrics.append(self.agent.update(self.buffer.sample()))
+            done += 1
+        self.num_updates += done
+        for s in slots:
+            s.updates += done
+        return n - done
+
+    def _save_stopped(self, step: int, slots: list[_EnvSlot], metrics: MetricSums) -> None:
+        """Checkpoint at a safe point: every episode in progress ends here (stored as truncated, logged)."""
+        open_eps = [i for i, s in enumerate(slots) if s.ep and len(s.ep["obs"]) > 1]
+        if open_eps:
+            self._store_episodes(step, slots, open_eps, metrics)
+        for s in slots:
+            s.ep, s.done = {}, True
+        if self.cfg.save_agent:
+            self.save(step)
+
+    def _nonfinite(self, step: int, slots: list[_EnvSlot], metrics: MetricSums, i: int, what: list[str]) -> None:
+        """Env ``i`` gave a non-finite ``what`` in the vector step starting at ``step`` (nothing of it recorded)."""
+        s = slots[i]
+        env = f" (env {i})" if self.num_envs > 1 else ""
+        where = (f"task {self.cfg.task}{env}: non-finite {' and '.join(what)} at step {s.t + 1} of episode "
+                 f"{self.env_resets[i] if self.env_resets else self.episodes + 1} (agent step {step + i:,})")
+        if "action" in what:
+            self._check_updates(step)  # NaN actions usually mean NaN weights: say so instead
+        if self.cfg.nonfinite == "skip_episode":
+            self.logger.info(f"warning: {where}: episode dropped (nonfinite=skip_episode), {s.t} steps not stored")
+            s.ep, s.done = {}, True
+            return
+        saved = ""
+        if self.cfg.save_agent:
+            self._save_stopped(step, slots, metrics)
+            saved = f"; checkpoint of the state before it at agent step {step:,}: {self.ckpt_path}"
+        raise NonFiniteError(f"{where}{saved}. Fix the environment, or pass nonfinite=skip_episode to drop such "
+                             "episodes")
+
     def train(self) -> TrainResult:
         cfg, agent, envs, N = self.cfg, self.agent, self.envs, self.num_envs
         self._t0 = time.time()
-        interrupted = False
-        prev_handler = signal.getsignal(signal.SIGTERM)
-        # SIGTERM (e.g. a job scheduler) is handled like Ctrl-C: save a checkpoint, then stop.
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+        stop = self.stop
         step = self.step
         slots = [_EnvSlot(step) for _ in range(N)]
         next_eval = self._next_eval_step()
         # Checkpoint opportunities: episode boundaries with one env, every vector step with N > 1.
         last_opportunity = step
-        metrics: list[dict[str, torch.Tensor]] = []  # of the updates since the last train.csv row
-        first_reset = True
+        metrics = MetricSums()  # of the updates since the last train.csv row
+        forced = False
         try:
-            while step <= cfg.steps:
-                ended = [i for i, s in enumerate(slots) if s.done]
-                if step >= next_eval and (N > 1 or ended):
-                    self._eval(step)
-                    next_eval = (step // cfg.eval_freq + 1) * cfg.eval_freq
-                finished = [i for i in ended if slots[i].ep and step > slots[i].start]
-                if finished:
-                    means = _metric_means(metrics)
-                    metrics = []
-                    for i in finished:
-                        self.buffer.add(self._finish_episode(slots[i].ep))
-                        slots[i].ep = {}
-                        self.episodes += 1
-                        self._log_episode(step, slots[i], means, env=i if N > 1 else None)
-                if finished or N > 1:
-                    if cfg.save_agent and (step // cfg.steps_per_checkpoint
-                                           > last_opportunity // cfg.steps_per_checkpoint):
-                        self.save(step, self._unstored_steps(slots, step))
-                    last_opportunity = step
-                if ended:
-                    # Seed the first reset of this (possibly resumed) process; later resets continue each env's RNG.
-                    seeds = [cfg.seed + i + self.episodes if first_reset else None for i in ended]
-                    first_reset = False
-                    for i, obs in zip(ended, envs.reset(ended, seeds), strict=True):
-                        slots[i].begin(self._new_episode(obs), step)
-                if step <= self.seed_steps and self.num_updates == 0:
-                    actions = [torch.from_numpy(a).float() for a in envs.sample_actions()]
-                else:
-                    obs = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
-                    t0 = torch.tensor([s.t == 0 for s in slots])  # (N,): warm start except at an env's first step
-                    actions = list(agent.act(obs, t0=t0, task=self.task_ids))  # one batched planning call
-                for i, (s, action, result) in enumerate(zip(slots, actions, envs.step([a.numpy() for a in actions]),
-                                                            strict=True)):
-                    obs, reward, terminated, truncated, info = result
-                    if terminated and not agent.episodic:
-                        raise RuntimeError(
-                            f"task {cfg.task} terminated at step {s.t + 1} of an episode"
-                            f"{f' (env {i})' if N > 1 else ''} but episodic=false: rerun with episodic=true "
-                            "(termination head and termination-aware targets)"
-                        )
-                    s.record(to_tensor(obs), action, reward, terminated, truncated, info)
-                # UTD 1 per agent step: each of this vector step's agent steps step..step+N-1 at or after
-                # seed_steps (and at most steps) gets one update; the first of the run gets the seed_steps
-                # pretraining updates instead. Steps taken before the buffer can sample get none (as the reference).
-                counted = min(step + N, cfg.steps + 1) - max(step, self.seed_steps)
-                if counted > 0 and self.buffer.can_sample():
-                    pretrain = self.num_updates == 0 and self.seed_steps > 0
-                    n = self.seed_steps + counted - 1 if pretrain else counted
-                    for _ in range(n):
-                        metrics.append(agent.update(self.buffer.sample()))
-                    self.num_updates += n
-                    for s in slots:
-                        s.updates += n
-                step += N
-                self.logger.progress(step, f"| episodes {self.episodes} | updates {self.num_updates:,}")
-            if N > 1 and next_eval <= cfg.steps:
-                # The last eval_freq multiple fell inside the last vector step (N does not divide steps).
-                self._eval(cfg.steps)
-        except KeyboardInterrupt:
-            interrupted = True
-            # One env: the partial episode is dropped and the checkpoint resumes at the start of that episode.
-            # N > 1: the checkpoint is at the start of the interrupted vector step; partial episodes are dropped.
-            saved = slots[0].start if N == 1 else min(step, cfg.steps)
-            if cfg.save_agent:
-                self.save(saved, self._unstored_steps(slots, saved))
-            self.logger.info(f"\ninterrupted at agent step {step:,}; checkpoint written at step "
-                             f"{saved:,}: rerun the same command with resume=true to continue")
-        except BaseException:
-            self.logger.close()
-            raise
+            with stop.handle_signals():
+                if self.pending_updates and not stop:
+                    # Owed by the agent step before the stop (e.g. the rest of the seed_steps pretraining updates).
+                    self.pending_updates = self._run_updates(self.pending_updates, metrics, slots)
+                while step <= cfg.steps and not stop:
+                    ended = [i for i, s in enumerate(slots) if s.done]
+                    if step >= next_eval and (N > 1 or ended):
+                        if not self._eval(step):
+                            break  # stopped during the evaluation: it runs again on resume
+                        next_eval = (step // cfg.eval_freq + 1) * cfg.eval_freq
+                    finished = [i for i in ended if slots[i].ep and step > slots[i].start]
+                    if finished:
+                        self._store_episodes(step, slots, finished, metrics)
+                    if finished or N > 1:
+                        if cfg.save_agent and (step // cfg.steps_per_checkpoint
+                                               > last_opportunity // cfg.steps_per_checkpoint):
+                            self.save(step, self._unstored_steps(slots, step))
+                        last_opportunity = step
+                    if ended:
+                        self._reset(ended, step, slots, metrics)
+                    if step <= self.seed_steps and self.num_updates == 0:
+                        actions = [torch.from_numpy(a).float() for a in envs.sample_actions()]
+                    else:
+                        obs = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
+                        t0 = torch.tensor([s.t == 0 for s in slots])  # (N,): warm start except at an env's first step
+                        actions = list(agent.act(obs, t0=t0, task=self.task_ids))  # one batched planning call
+                    if self.action_mask is not None:
+                        actions = [a * self.action_mask for a in actions]
+                    actions_np = [a.numpy() for a in actions]
+                    bad_actions = [i for i, a in enumerate(actions_np) if not np.isfinite(a).all()]
+                    for i in bad_actions:
+                        self._nonfinite(step, slots, metrics, i, ["action"])
+                    results = envs.step(actions_np)
+                    # Every env's result is checked before any is recorded, so the checkpoint of a non-finite
+                    # error holds the state before this vector step.
+                    bad_results = {i: nonfinite_parts(r[0], r[1]) for i, r in enumerate(results)}
+                    for i, bad in bad_results.items():
+                        if bad and i not in bad_actions:
+                            self._nonfinite(step, slots, metrics, i, bad)
+                    for i, (s, action, result) in enumerate(zip(slots, actions, results, strict=True)):
+                        obs, reward, terminated, truncated, info = result
+                        if i in bad_actions or bad_results[i]:
+                            continue  # skip_episode: dropped above; the env is reset next
+                        if terminated and not agent.episodic:
+                            raise RuntimeError(
+                                f"task {cfg.task} terminated at step {s.t + 1} of an episode"
+                                f"{f' (env {i})' if N > 1 else ''} but episodic=false: rerun with episodic=true "
+                                "(termination head and termination-aware targets)"
+                            )
+                        s.record(to_tensor(obs), action, reward, terminated, truncated, info)
+                    # UTD 1 per agent step: each of this vector step's agent steps step..step+N-1 at or after
+                    # seed_steps (and at most steps) gets one update; the first of the run gets the seed_steps
+                    # pretraining updates instead. Steps taken before the buffer can sample get none (as the
+                    # reference).
+                    counted = min(step + N, cfg.steps + 1) - max(step, self.seed_steps)
+                    if counted > 0 and self.buffer.can_sample():
+                        pretrain = self.num_updates == 0 and self.seed_steps > 0
+                        n = self.seed_steps + counted - 1 if pretrain else counted
+                        self.pending_updates = self._run_updates(n, metrics, slots)
+                    step += N
+                    self.logger.progress(step, f"| episodes {self.episodes} | updates {self.num_updates:,}")
+                if not stop and next_eval <= cfg.steps:
+                    # The last eval_freq multiple was not reached at an episode boundary or vector step start (N
+                    # does not divide steps; or episode boundaries moved by a stop mid-episode): evaluate it now.
+                    self._eval(cfg.steps)
+                if stop:
+                    # A safe point: the agent step, update or evaluation episode in progress has completed.
+                    self._save_stopped(step, slots, metrics)
+                    saved = f"checkpoint {self.ckpt_path} written; " if cfg.save_agent else ""
+                    self.logger.info(f"stopped ({stop.reason}) at agent step {step:,} ({self.num_updates:,} "
+                                     f"updates); {saved}rerun the same command with resume=true to continue")
+        except BaseException as e:
+            # A second signal stops at once: KeyboardInterrupt from the handler (or, raised inside compiled code,
+            # whatever error it surfaced as). Nothing is saved: the state may be mid-update.
+            if not (isinstance(e, KeyboardInterrupt) or stop.forced):
+                self.logger.close()
+                raise
+            forced = True
+            self.logger.info(f"\nstopped at once ({stop.reason or 'KeyboardInterrupt'}) at agent step {step:,}; "
+                             f"nothing saved now: rerun the same command with resume=true to continue from the "
+                             f"last checkpoint")
         finally:
-            signal.signal(signal.SIGTERM, prev_handler)
             envs.close()
+        interrupted = bool(stop) or forced
         # The reference loop takes steps + 1 env steps; the last one starts an episode that is dropped (with N > 1
         # envs, the last vector step's agent steps beyond steps are dropped likewise).
         step = min(step, cfg.steps)
@@ -460,8 +678,9 @@ class OnlineTrainer:
             ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._trainer_state(step)),
                                 self.run_dir / "models" / "final.pt")
         self.logger.close()
+        self.step = step
         return TrainResult(agent, step, self.num_updates, self.episodes, self.evals,
-                           self.run_dir, interrupted)
+                           self.run_dir, interrupted, forced)
 
     def _log_episode(self, step: int, slot: _EnvSlot, means: dict[str, float], env: int | None) -> None:
         wall = max(time.time() - slot.wall, 1e-9)
@@ -480,27 +699,56 @@ class OnlineTrainer:
         self.logger.log_train(row)
 
 
-def _metric_means(metrics: list[dict[str, torch.Tensor]]) -> dict[str, float]:
-    """Mean of each update metric; one host sync for all of them (stack on device, then read back)."""
-    if not metrics:
-        return {}
-    keys = list(metrics[0])
-    means = torch.stack([torch.stack([m[k].float() for m in metrics]).mean() for k in keys]).tolist()
-    return dict(zip(keys, means, strict=True))
+class MetricSums:
+    """Running sums of the update metrics since the last log row, kept on the device (no host sync per update).
+
+    The trainers used to keep every update's metric dict until the row was written. With the compiled fused-kernel
+    update, each retained dict kept about 2 MB of host memory alive (measured: 2.3 MB per update at model_size=1,
+    0.1 MB without the fused kernels, nothing with running sums), so the ``seed_steps`` pretraining updates of one
+    episode grew a model_size=1 run to 6.7 GB. Summing as they arrive lets each update's outputs go at once."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def append(self, metrics: dict[str, torch.Tensor]) -> None:
+        if not self.sums:
+            self.sums = {k: v.detach().float().clone() for k, v in metrics.items()}
+        else:
+            for k, v in metrics.items():
+                self.sums[k] = self.sums[k] + v.detach().float()
+        self.count += 1
+
+    def clear(self) -> None:
+        self.sums, self.count = {}, 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def means(self) -> dict[str, float]:
+        """Mean of each metric; one host sync for all of them (stacked on the device, then read back)."""
+        if not self.count:
+            return {}
+        keys = list(self.sums)
+        values = (torch.stack([self.sums[k] for k in keys]) / self.count).tolist()
+        return dict(zip(keys, values, strict=True))
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+def _metric_means(metrics: MetricSums) -> dict[str, float]:
+    return metrics.means()
 
 
-def train(cfg: Config) -> TrainResult:
+def train(cfg: Config, stop: StopRequest | None = None) -> TrainResult:
     """Train an agent on ``cfg.task``: online for single tasks (:class:`OnlineTrainer`), offline from the dataset for
-    the task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`), as the reference's train.py."""
-    if cfg.multitask:
-        from .offline import OfflineTrainer
+    the task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`), as the reference's train.py. SIGINT/SIGTERM
+    already stop at a safe point while the trainer is being built (envs, a resumed checkpoint, the dataset)."""
+    stop = stop if stop is not None else StopRequest()
+    with stop.handle_signals():
+        if cfg.multitask:
+            from .offline import OfflineTrainer
 
-        return OfflineTrainer(cfg).train()
-    return OnlineTrainer(cfg).train()
+            return OfflineTrainer(cfg, stop=stop).train()
+        return OnlineTrainer(cfg, stop=stop).train()
 
 
-__all__ = ["EnvSpec", "OnlineTrainer", "TrainResult", "evaluate", "evaluate_tasks", "train"]
+__all__ = ["EnvSpec", "NonFiniteError", "OnlineTrainer", "TrainResult", "evaluate", "evaluate_tasks", "train"]

@@ -46,17 +46,36 @@ def load_dm_env(task: str, seed: int):
     return suite.load(domain, sub, task_kwargs={"random": seed}, visualize_reward=False)
 
 
+def set_fast_rendering(model) -> None:
+    """Turn off MSAA, shadows and reflections of a MuJoCo model's renders (``render=fast``).
+
+    dm_control renders with the model's own visual settings (4x MSAA, light shadows, the floor's reflectance), which
+    is what the reference's pixel observations look like; on a CPU renderer (OSMesa, or EGL on llvmpipe) those
+    effects cost most of the frame. Frames keep their content but lose the effects, so an agent trained on them
+    sees other images than the published pixel results were learned on.
+    """
+    model.vis.quality.offsamples = 0
+    model.light_castshadow[:] = 0
+    model.mat_reflectance[:] = 0
+
+
 class DMControlEnv(gym.Env):
     """One dm_control task as a Gymnasium env (one control step per ``step``).
 
     ``terminated`` is true only when dm_control ends an episode with discount 0; its time limit is a truncation.
+    ``render``: "reference" renders as dm_control does by default (``physics.render``, the reference's pixels);
+    "fast" without MSAA, shadows and reflections (:func:`set_fast_rendering`), for observations and videos alike.
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, task: str, seed: int, render_size: int = 384) -> None:
+    def __init__(self, task: str, seed: int, render_size: int = 384, render: str = "reference") -> None:
         self.task = task
         self._env = load_dm_env(task, seed)
+        if render == "fast":
+            set_fast_rendering(self._env.physics.model)
+        elif render != "reference":
+            raise ValueError(f"render={render!r}: choose reference or fast")
         spec = self._env.action_spec()
         self._low = spec.minimum.astype(np.float64)
         self._high = spec.maximum.astype(np.float64)
@@ -98,18 +117,14 @@ class DMControlEnv(gym.Env):
 
 class PixelObs(gym.Wrapper):
     """Replace observations by the last ``frames`` RGB renders stacked channel-first: (3 * frames, size, size)
-    uint8. At reset the first frame is repeated (spec §4.2). Rendering uses fast settings (no MSAA, shadows or
-    reflections, about 10x faster on a CPU renderer); frames keep their content but lose those effects."""
+    uint8. At reset the first frame is repeated (spec §4.2). Frames are ``physics.render(size, size, camera_id)``
+    with the settings the env was built with (``render=reference`` or ``fast``, see :class:`DMControlEnv`)."""
 
     def __init__(self, env: gym.Env, size: int = 64, frames: int = 3) -> None:
         super().__init__(env)
         self.size, self.frames = size, frames
         self._stack: deque[np.ndarray] = deque(maxlen=frames)
         self.observation_space = gym.spaces.Box(0, 255, (3 * frames, size, size), np.uint8)
-        model = env.unwrapped.physics.model
-        model.vis.quality.offsamples = 0
-        model.light_castshadow[:] = 0
-        model.mat_reflectance[:] = 0
 
     def _frame(self) -> np.ndarray:
         return np.ascontiguousarray(self.env.unwrapped.render(self.size).transpose(2, 0, 1))
@@ -129,7 +144,7 @@ class PixelObs(gym.Wrapper):
 
 def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     """Build a DMControl task with the reference settings (action repeat 2, 500 agent steps)."""
-    env: gym.Env = DMControlEnv(task, cfg.seed)
+    env: gym.Env = DMControlEnv(task, cfg.seed, render=cfg.render)
     env = ActionRepeat(env, ACTION_REPEAT)
     if cfg.obs == "rgb":
         env = PixelObs(env)
