@@ -270,18 +270,22 @@ def parity_rows(out: Path) -> list[dict]:
             evals = read_eval(run_dir / "eval.csv", metric) if (run_dir / "eval.csv").is_file() else {}
             final = evals.get(PARITY_FRAMES)
             ours[seed] = final[0] if final else None
-            elapsed = None
-            if (run_dir / "eval.csv").is_file():
-                with open(run_dir / "eval.csv") as f:
-                    times = [float(r["elapsed_time"]) for r in csv.DictReader(f)]
-                elapsed = times[-1] if times else None
+            # Progress: the last row of either log (training rows come every episode, evaluations every 10k frames).
+            elapsed, frames = None, max(evals, default=0)
+            for log in ("eval.csv", "train.csv"):
+                if (run_dir / log).is_file():
+                    with open(run_dir / log) as f:
+                        for r in csv.DictReader(f):
+                            if r.get("elapsed_time"):
+                                elapsed = max(elapsed or 0.0, float(r["elapsed_time"]))
+                            frames = max(frames, int(float(r["step"])))
             machine = None
             if (run_dir / "machine.jsonl").is_file():
                 lines = (run_dir / "machine.jsonl").read_text().splitlines()
                 machine = json.loads(lines[-1]) if lines else None
             rows.append({"task": task, "model_size": model_size, "obs": obs, "seed": seed, "metric": metric,
                          "evals": evals, "final": ours[seed], "final_episodes": final[1] if final else None,
-                         "frames": max(evals) if evals else 0, "published": published, "elapsed": elapsed,
+                         "frames": frames, "published": published, "elapsed": elapsed,
                          "speed": run_speed(run_dir), "machine": machine, "started": bool(evals)})
         status = verdict(task, ours, published) if published else "n/a"
         for r in rows:

@@ -1,4 +1,4 @@
-"""Soak test of stopping and resuming (issue 15): interrupt one training run many times at random moments with
+"""Soak test of stopping and resuming: interrupt one training run many times at random moments with
 SIGINT, SIGTERM and SIGKILL, resuming each time with the same command, then check the finished run.
 
     python benchmarks/soak.py --work /tmp/soak --interrupts 20 [--reference 659 891] [-- key=value ...]

@@ -25,7 +25,8 @@ import torch
 from tdmpc2.config import parse_overrides
 from tdmpc2.envs import register
 from tdmpc2.envs import registry as envs_registry
-from tdmpc2.trainer import OnlineTrainer, TrainResult
+from tdmpc2.runs import TrainResult
+from tdmpc2.trainer import OnlineTrainer
 
 from .conftest import tiny_overrides
 

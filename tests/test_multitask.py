@@ -231,7 +231,7 @@ def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
     it alone gives: with the deterministic policy mean (mpc=false) the same episodes, up to float rounding."""
     from tdmpc2.agent import TDMPC2
     from tdmpc2.checkpoint import load_file
-    from tdmpc2.trainer import evaluate_tasks
+    from tdmpc2.evaluation import evaluate_tasks
 
     cfg = parse_overrides(tiny_overrides(task="mt30", mpc="false"))
     env, spec = make_env(cfg)

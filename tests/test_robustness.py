@@ -1,4 +1,4 @@
-"""Nothing lost (issue 15): stopping is an event (SIGINT/SIGTERM stop at a safe point with a consistent checkpoint,
+"""Nothing lost: stopping is an event (SIGINT/SIGTERM stop at a safe point with a consistent checkpoint,
 exit 0; a second signal stops at once), resume is exact with the on-disk buffer, old checkpoints still resume,
 non-finite numbers are caught at the environment's edge and in updates, checkpoints survive failed writes and
 corrupt files.
@@ -25,7 +25,8 @@ from tdmpc2 import checkpoint as ckpt_io
 from tdmpc2.config import parse_overrides
 from tdmpc2.envs import register
 from tdmpc2.envs import registry as envs_registry
-from tdmpc2.trainer import NonFiniteError, OnlineTrainer
+from tdmpc2.runs import NonFiniteError
+from tdmpc2.trainer import OnlineTrainer
 
 from .conftest import tiny_overrides
 

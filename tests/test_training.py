@@ -174,7 +174,7 @@ def test_pixel_observations_train(tmp_path):
 def test_metric_sums_mean_and_hold_no_update_outputs():
     """The trainers' metric accumulator gives the per-key mean of the updates' metrics (any dtype) and keeps one
     running tensor per key, not the updates' own outputs (retaining those grew compiled runs by ~2 MB/update)."""
-    from tdmpc2.trainer import MetricSums
+    from tdmpc2.runs import MetricSums
 
     sums = MetricSums()
     outputs = [{"loss": torch.tensor(v), "norm": torch.tensor(2 * v, dtype=torch.bfloat16)} for v in (1.0, 2.0, 6.0)]

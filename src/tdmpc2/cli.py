@@ -60,7 +60,8 @@ def _evaluate(args: list[str]) -> int:
     from . import checkpoint as ckpt_io
     from .agent import TDMPC2
     from .envs import make_env
-    from .trainer import evaluate, set_seed
+    from .evaluation import evaluate
+    from .runs import set_seed
 
     cli = parse_overrides(args)
     if cli.checkpoint is None:
@@ -113,7 +114,7 @@ def _evaluate(args: list[str]) -> int:
 
 
 def _episode_progress(cfg: Config, has_success: bool):
-    """``on_episode`` callback of :func:`tdmpc2.trainer.evaluate`: one line per finished episode with its return
+    """``on_episode`` callback of :func:`tdmpc2.evaluation.evaluate`: one line per finished episode with its return
     (and success where the domain reports it) and an ETA (an episode can take minutes on a CPU)."""
     from .logger import CountProgress
 
@@ -132,9 +133,9 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
     reward / 10 on the others); the results also go to ``<run_dir>/eval.json``."""
     import json
 
+    from .evaluation import evaluate, evaluate_tasks
     from .logger import CountProgress
     from .offline import eval_task_ids
-    from .trainer import evaluate, evaluate_tasks
 
     ids = eval_task_ids(cfg, env.tasks)
     # Tasks with the same episode length run side by side, so they finish in groups; the ETA is per task.
@@ -190,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         if command == "train":
-            from .trainer import train
+            from .train import train
 
             cfg = parse_overrides(args)
             result = train(cfg)
@@ -230,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("stopped at once", file=sys.stderr)
         return 130
     except Exception as e:
-        from .trainer import NonFiniteError
+        from .runs import NonFiniteError
 
         if not isinstance(e, NonFiniteError):
             raise

@@ -25,17 +25,10 @@ from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError
 from .envs import MissingExtraError, make_env
+from .evaluation import evaluate_tasks, normalized_score
 from .logger import CountProgress, CSVLog, Logger
+from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, set_seed
 from .stop import StopRequest
-from .trainer import (
-    MetricSums,
-    NonFiniteError,
-    TrainResult,
-    _metric_means,
-    evaluate_tasks,
-    normalized_score,
-    set_seed,
-)
 
 DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
 NUM_CHUNKS = {"mt30": 4, "mt80": 20}
@@ -152,7 +145,7 @@ class OfflineTrainer:
 
     SIGINT/SIGTERM (see :mod:`tdmpc2.stop`) stop after the update or evaluation episode in progress with a
     checkpoint (an evaluation cut short runs again on resume). A non-finite loss or gradient norm (checked at
-    every log row and before every checkpoint) stops the run with :class:`~tdmpc2.trainer.NonFiniteError`
+    every log row and before every checkpoint) stops the run with :class:`~tdmpc2.runs.NonFiniteError`
     without saving, so the last good checkpoint is kept.
     """
 

@@ -3,10 +3,7 @@ logging, checkpoints and resume."""
 
 from __future__ import annotations
 
-import math
-import random
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,193 +15,21 @@ from .buffer import ReplayBuffer
 from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
 from .envs.vector import make_vector_env
+from .evaluation import _evaluate_side_by_side, evaluate, evaluate_tasks, normalized_score  # noqa: F401
 from .logger import Logger
+from .runs import (
+    MetricSums,
+    NonFiniteError,
+    TrainResult,
+    _metric_means,
+    nonfinite_parts,
+    reset_seed,
+    set_seed,
+    to_tensor,
+)
 from .stop import StopRequest
 
 CHECKPOINT_NAME = "checkpoint.pt"
-
-
-def set_seed(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    if torch.cuda.is_available():
-        torch.cuda.manual_seed_all(seed)
-
-
-def to_tensor(obs: np.ndarray) -> torch.Tensor:
-    t = torch.from_numpy(np.asarray(obs))
-    return t if t.dtype == torch.uint8 else t.float()
-
-
-@dataclass
-class TrainResult:
-    """What a finished (or interrupted) run reached."""
-
-    agent: TDMPC2
-    step: int  # agent steps taken
-    num_updates: int
-    episodes: int
-    evals: list[dict] = field(default_factory=list)
-    run_dir: Path | None = None
-    interrupted: bool = False  # stopped by a signal (or StopRequest.request) before the end
-    forced: bool = False  # stopped at once by a second signal: nothing was saved at that moment
-
-
-class NonFiniteError(RuntimeError):
-    """A NaN or infinity from an environment (observation, reward, action) or in an update (loss, gradient)."""
-
-
-def reset_seed(env_seed: int, k: int) -> int:
-    """Seed of the ``k``-th reset (0-based) of the training env built with ``env_seed``. The first is
-    ``env_seed`` itself (as before); every later one is derived from (env_seed, k) rather than continuing the env's
-    RNG, so a resumed run resets its envs exactly as an uninterrupted run does."""
-    if k == 0:
-        return env_seed
-    return int(np.random.SeedSequence([env_seed, k]).generate_state(1)[0])
-
-
-def nonfinite_parts(obs, reward=0.0) -> list[str]:
-    """Which of an env step's observation and reward are not finite (NumPy on the host: no device sync)."""
-    bad = []
-    o = np.asarray(obs)
-    if o.dtype.kind in "fc" and not np.isfinite(o).all():
-        bad.append("observation")
-    if not math.isfinite(float(reward)):
-        bad.append("reward")
-    return bad
-
-
-def evaluate(
-    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None,
-    stop: StopRequest | None = None, on_episode=None,
-) -> dict:
-    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
-    ``episodes``, the number run. If ``video`` is a list, the frames of the first episode are appended to it.
-    ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
-    it). ``stop``: when it is set, no further episode starts (the result then has fewer than ``episodes``).
-    ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
-    progress output."""
-    rewards, successes, lengths = [], [], []
-    options = {"task": task} if task is not None else None
-    task_t = torch.tensor([task]) if task is not None else None
-    for i in range(episodes):
-        if stop:
-            break
-        obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
-        done, ep_reward, t = False, 0.0, 0
-        while not done:
-            if video is not None and i == 0:
-                video.append(env.unwrapped.render())
-            action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True, task=task_t)[0]
-            obs, reward, terminated, truncated, info = env.step(action.numpy())
-            ep_reward += float(reward)
-            t += 1
-            done = terminated or truncated
-        rewards.append(ep_reward)
-        successes.append(float(info.get("success", 0.0)))
-        lengths.append(t)
-        if on_episode is not None:
-            on_episode(i, {"episode_reward": ep_reward, "episode_success": successes[-1], "episode_length": t})
-    mean = (lambda v: float(np.mean(v))) if rewards else (lambda v: float("nan"))
-    return {
-        "episode_reward": mean(rewards),
-        "episode_success": mean(successes),
-        "episode_length": mean(lengths),
-        "episodes": len(rewards),
-    }
-
-
-def normalized_score(task: str, result: dict) -> float:
-    """The reference's per-task score of a multitask evaluation: success x 100 for Meta-World, reward / 10 for the
-    others (DMControl returns are in [0, 1000]); the set's normalized score is the mean over its tasks."""
-    return 100.0 * result["episode_success"] if task.startswith("mw-") else result["episode_reward"] / 10.0
-
-
-def evaluate_tasks(
-    agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
-    on_task=None, batched: bool = True, stop: StopRequest | None = None, video: list | None = None,
-) -> dict:
-    """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
-
-    ``batched`` (default): the tasks with the same episode length run side by side, one batched planning call
-    per step for all of them (an mt80 evaluation is then 2 x 500 + ... planning calls per episode round instead of
-    30 x 500 + 50 x 100), episode ``e`` of every task reset with seed ``seed + e`` as in :func:`evaluate`. With
-    ``batched=False`` the tasks are evaluated one after another by :func:`evaluate`.
-
-    Returns ``{"tasks": {name: result}, "normalized_score": mean score, "stopped": bool}``; ``on_task(name,
-    result)`` is called as tasks finish (for progress output). ``stop``: once set, no further episode (round)
-    starts; ``stopped`` says whether the evaluation was cut short (its results then cover fewer episodes or tasks).
-    ``video``: if a list, the frames of the first episode of the first task of ``tasks`` are appended to it.
-    """
-    ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
-    results: dict[str, dict] = {}
-    if not batched:
-        for i in ids:
-            if stop:
-                break
-            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i, stop=stop,
-                                             video=video if i == ids[0] else None)
-            if on_task is not None:
-                on_task(env.tasks[i], results[env.tasks[i]])
-    else:
-        groups: dict[int, list[int]] = {}
-        for i in ids:
-            groups.setdefault(env.spec_of(i).episode_length, []).append(i)
-        for group in groups.values():
-            if stop:
-                break
-            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed, stop,
-                                              video=video if ids[0] in group else None)
-            for i in group:
-                results[env.tasks[i]] = per_task[i]
-                if on_task is not None:
-                    on_task(env.tasks[i], per_task[i])
-        results = {env.tasks[i]: results[env.tasks[i]] for i in ids if env.tasks[i] in results}  # in the order asked
-    stopped = len(results) < len(ids) or any(r["episodes"] < episodes for r in results.values())
-    score = float(np.mean([normalized_score(n, r) for n, r in results.items()])) if results else float("nan")
-    return {"tasks": results, "normalized_score": score, "stopped": stopped}
-
-
-def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None,
-                           stop: StopRequest | None = None, video: list | None = None) -> dict[int, dict]:
-    """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
-    one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
-    ignored) so the batch shape, and with it any compiled graph, stays the same. ``video``: a list that receives
-    the frames of the first episode of ``ids[0]``."""
-    n = len(ids)
-    subs = [env.env(i) for i in ids]
-    task = torch.tensor(ids)
-    stats = {i: {"r": [], "s": [], "l": []} for i in ids}
-    for e in range(episodes):
-        if stop:
-            break
-        obs = [env.pad(sub.reset(seed=None if seed is None else seed + e)[0]) for sub in subs]
-        done = [False] * n
-        ret, length, success = [0.0] * n, [0] * n, [0.0] * n
-        t = 0
-        while not all(done):
-            if video is not None and e == 0 and not done[0]:
-                video.append(subs[0].unwrapped.render())
-            batch = torch.from_numpy(np.stack(obs)).float()
-            actions = agent.act(batch, t0=t == 0, eval_mode=True, task=task)
-            for j, (i, sub) in enumerate(zip(ids, subs, strict=True)):
-                if done[j]:
-                    continue
-                o, r, terminated, truncated, info = sub.step(actions[j, : env.action_dims[i]].numpy())
-                obs[j] = env.pad(o)
-                ret[j] += float(r)
-                length[j] += 1
-                success[j] = float(info.get("success", 0.0))
-                done[j] = bool(terminated or truncated)
-            t += 1
-        for j, i in enumerate(ids):
-            stats[i]["r"].append(ret[j])
-            stats[i]["s"].append(success[j])
-            stats[i]["l"].append(length[j])
-    mean = (lambda v: float(np.mean(v)) if v else float("nan"))
-    return {i: {"episode_reward": mean(v["r"]), "episode_success": mean(v["s"]), "episode_length": mean(v["l"]),
-                "episodes": len(v["r"])} for i, v in stats.items()}
 
 
 class _EnvSlot:
@@ -699,56 +524,19 @@ class OnlineTrainer:
         self.logger.log_train(row)
 
 
-class MetricSums:
-    """Running sums of the update metrics since the last log row, kept on the device (no host sync per update).
+def __getattr__(name: str):
+    # ``train`` (the online/offline dispatcher) lives in tdmpc2.train, which imports both trainers; it is re-exported
+    # here on first use, so that importing this module does not import the offline trainer.
+    if name == "train":
+        from .train import train
 
-    The trainers used to keep every update's metric dict until the row was written. With the compiled fused-kernel
-    update, each retained dict kept about 2 MB of host memory alive (measured: 2.3 MB per update at model_size=1,
-    0.1 MB without the fused kernels, nothing with running sums), so the ``seed_steps`` pretraining updates of one
-    episode grew a model_size=1 run to 6.7 GB. Summing as they arrive lets each update's outputs go at once."""
-
-    def __init__(self) -> None:
-        self.sums: dict[str, torch.Tensor] = {}
-        self.count = 0
-
-    def append(self, metrics: dict[str, torch.Tensor]) -> None:
-        if not self.sums:
-            self.sums = {k: v.detach().float().clone() for k, v in metrics.items()}
-        else:
-            for k, v in metrics.items():
-                self.sums[k] = self.sums[k] + v.detach().float()
-        self.count += 1
-
-    def clear(self) -> None:
-        self.sums, self.count = {}, 0
-
-    def __len__(self) -> int:
-        return self.count
-
-    def means(self) -> dict[str, float]:
-        """Mean of each metric; one host sync for all of them (stacked on the device, then read back)."""
-        if not self.count:
-            return {}
-        keys = list(self.sums)
-        values = (torch.stack([self.sums[k] for k in keys]) / self.count).tolist()
-        return dict(zip(keys, values, strict=True))
+        return train
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def _metric_means(metrics: MetricSums) -> dict[str, float]:
-    return metrics.means()
-
-
-def train(cfg: Config, stop: StopRequest | None = None) -> TrainResult:
-    """Train an agent on ``cfg.task``: online for single tasks (:class:`OnlineTrainer`), offline from the dataset for
-    the task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`), as the reference's train.py. SIGINT/SIGTERM
-    already stop at a safe point while the trainer is being built (envs, a resumed checkpoint, the dataset)."""
-    stop = stop if stop is not None else StopRequest()
-    with stop.handle_signals():
-        if cfg.multitask:
-            from .offline import OfflineTrainer
-
-            return OfflineTrainer(cfg, stop=stop).train()
-        return OnlineTrainer(cfg, stop=stop).train()
-
-
-__all__ = ["EnvSpec", "NonFiniteError", "OnlineTrainer", "TrainResult", "evaluate", "evaluate_tasks", "train"]
+# Re-exported for code that imported them from here (they moved to tdmpc2.runs and tdmpc2.evaluation).
+__all__ = [
+    "EnvSpec", "MetricSums", "NonFiniteError", "OnlineTrainer", "TrainResult", "evaluate", "evaluate_tasks",
+    "nonfinite_parts", "normalized_score", "reset_seed", "set_seed", "to_tensor",
+    "train",  # noqa: F822 (provided by __getattr__ above)
+]

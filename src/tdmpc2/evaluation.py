@@ -1,0 +1,148 @@
+"""Evaluation of an agent without exploration noise, shared by the online and offline trainers and ``tdmpc2
+evaluate``: single-task episodes (:func:`evaluate`) and per-task evaluation of a multitask agent
+(:func:`evaluate_tasks`, tasks with the same episode length side by side) with the reference's normalized score
+(:func:`normalized_score`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .agent import TDMPC2
+from .runs import to_tensor
+from .stop import StopRequest
+
+
+def evaluate(
+    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None,
+    stop: StopRequest | None = None, on_episode=None,
+) -> dict:
+    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
+    ``episodes``, the number run. If ``video`` is a list, the frames of the first episode are appended to it.
+    ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
+    it). ``stop``: when it is set, no further episode starts (the result then has fewer than ``episodes``).
+    ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
+    progress output."""
+    rewards, successes, lengths = [], [], []
+    options = {"task": task} if task is not None else None
+    task_t = torch.tensor([task]) if task is not None else None
+    for i in range(episodes):
+        if stop:
+            break
+        obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
+        done, ep_reward, t = False, 0.0, 0
+        while not done:
+            if video is not None and i == 0:
+                video.append(env.unwrapped.render())
+            action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True, task=task_t)[0]
+            obs, reward, terminated, truncated, info = env.step(action.numpy())
+            ep_reward += float(reward)
+            t += 1
+            done = terminated or truncated
+        rewards.append(ep_reward)
+        successes.append(float(info.get("success", 0.0)))
+        lengths.append(t)
+        if on_episode is not None:
+            on_episode(i, {"episode_reward": ep_reward, "episode_success": successes[-1], "episode_length": t})
+    mean = (lambda v: float(np.mean(v))) if rewards else (lambda v: float("nan"))
+    return {
+        "episode_reward": mean(rewards),
+        "episode_success": mean(successes),
+        "episode_length": mean(lengths),
+        "episodes": len(rewards),
+    }
+
+
+def normalized_score(task: str, result: dict) -> float:
+    """The reference's per-task score of a multitask evaluation: success x 100 for Meta-World, reward / 10 for the
+    others (DMControl returns are in [0, 1000]); the set's normalized score is the mean over its tasks."""
+    return 100.0 * result["episode_success"] if task.startswith("mw-") else result["episode_reward"] / 10.0
+
+
+def evaluate_tasks(
+    agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
+    on_task=None, batched: bool = True, stop: StopRequest | None = None, video: list | None = None,
+) -> dict:
+    """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
+
+    ``batched`` (default): the tasks with the same episode length run side by side, one batched planning call
+    per step for all of them (an mt80 evaluation is then 2 x 500 + ... planning calls per episode round instead of
+    30 x 500 + 50 x 100), episode ``e`` of every task reset with seed ``seed + e`` as in :func:`evaluate`. With
+    ``batched=False`` the tasks are evaluated one after another by :func:`evaluate`.
+
+    Returns ``{"tasks": {name: result}, "normalized_score": mean score, "stopped": bool}``; ``on_task(name,
+    result)`` is called as tasks finish (for progress output). ``stop``: once set, no further episode (round)
+    starts; ``stopped`` says whether the evaluation was cut short (its results then cover fewer episodes or tasks).
+    ``video``: if a list, the frames of the first episode of the first task of ``tasks`` are appended to it.
+    """
+    ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
+    results: dict[str, dict] = {}
+    if not batched:
+        for i in ids:
+            if stop:
+                break
+            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i, stop=stop,
+                                             video=video if i == ids[0] else None)
+            if on_task is not None:
+                on_task(env.tasks[i], results[env.tasks[i]])
+    else:
+        groups: dict[int, list[int]] = {}
+        for i in ids:
+            groups.setdefault(env.spec_of(i).episode_length, []).append(i)
+        for group in groups.values():
+            if stop:
+                break
+            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed, stop,
+                                              video=video if ids[0] in group else None)
+            for i in group:
+                results[env.tasks[i]] = per_task[i]
+                if on_task is not None:
+                    on_task(env.tasks[i], per_task[i])
+        results = {env.tasks[i]: results[env.tasks[i]] for i in ids if env.tasks[i] in results}  # in the order asked
+    stopped = len(results) < len(ids) or any(r["episodes"] < episodes for r in results.values())
+    score = float(np.mean([normalized_score(n, r) for n, r in results.items()])) if results else float("nan")
+    return {"tasks": results, "normalized_score": score, "stopped": stopped}
+
+
+def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None,
+                           stop: StopRequest | None = None, video: list | None = None) -> dict[int, dict]:
+    """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
+    one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
+    ignored) so the batch shape, and with it any compiled graph, stays the same. ``video``: a list that receives
+    the frames of the first episode of ``ids[0]``."""
+    n = len(ids)
+    subs = [env.env(i) for i in ids]
+    task = torch.tensor(ids)
+    stats = {i: {"r": [], "s": [], "l": []} for i in ids}
+    for e in range(episodes):
+        if stop:
+            break
+        obs = [env.pad(sub.reset(seed=None if seed is None else seed + e)[0]) for sub in subs]
+        done = [False] * n
+        ret, length, success = [0.0] * n, [0] * n, [0.0] * n
+        t = 0
+        while not all(done):
+            if video is not None and e == 0 and not done[0]:
+                video.append(subs[0].unwrapped.render())
+            batch = torch.from_numpy(np.stack(obs)).float()
+            actions = agent.act(batch, t0=t == 0, eval_mode=True, task=task)
+            for j, (i, sub) in enumerate(zip(ids, subs, strict=True)):
+                if done[j]:
+                    continue
+                o, r, terminated, truncated, info = sub.step(actions[j, : env.action_dims[i]].numpy())
+                obs[j] = env.pad(o)
+                ret[j] += float(r)
+                length[j] += 1
+                success[j] = float(info.get("success", 0.0))
+                done[j] = bool(terminated or truncated)
+            t += 1
+        for j, i in enumerate(ids):
+            stats[i]["r"].append(ret[j])
+            stats[i]["s"].append(success[j])
+            stats[i]["l"].append(length[j])
+    mean = (lambda v: float(np.mean(v)) if v else float("nan"))
+    return {i: {"episode_reward": mean(v["r"]), "episode_success": mean(v["s"]), "episode_length": mean(v["l"]),
+                "episodes": len(v["r"])} for i, v in stats.items()}
+
+
+__all__ = ["evaluate", "evaluate_tasks", "normalized_score"]

@@ -1,0 +1,108 @@
+"""What the online and offline trainers share about a run: its result (:class:`TrainResult`), seeding
+(:func:`set_seed`, :func:`reset_seed`), the observation-to-tensor conversion, the non-finite checks
+(:class:`NonFiniteError`, :func:`nonfinite_parts`) and the running sums of update metrics (:class:`MetricSums`)."""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .agent import TDMPC2
+
+
+def set_seed(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    if torch.cuda.is_available():
+        torch.cuda.manual_seed_all(seed)
+
+
+def to_tensor(obs: np.ndarray) -> torch.Tensor:
+    t = torch.from_numpy(np.asarray(obs))
+    return t if t.dtype == torch.uint8 else t.float()
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or interrupted) run reached."""
+
+    agent: TDMPC2
+    step: int  # agent steps taken
+    num_updates: int
+    episodes: int
+    evals: list[dict] = field(default_factory=list)
+    run_dir: Path | None = None
+    interrupted: bool = False  # stopped by a signal (or StopRequest.request) before the end
+    forced: bool = False  # stopped at once by a second signal: nothing was saved at that moment
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN or infinity from an environment (observation, reward, action) or in an update (loss, gradient)."""
+
+
+def reset_seed(env_seed: int, k: int) -> int:
+    """Seed of the ``k``-th reset (0-based) of the training env built with ``env_seed``. The first is
+    ``env_seed`` itself (as before); every later one is derived from (env_seed, k) rather than continuing the env's
+    RNG, so a resumed run resets its envs exactly as an uninterrupted run does."""
+    if k == 0:
+        return env_seed
+    return int(np.random.SeedSequence([env_seed, k]).generate_state(1)[0])
+
+
+def nonfinite_parts(obs, reward=0.0) -> list[str]:
+    """Which of an env step's observation and reward are not finite (NumPy on the host: no device sync)."""
+    bad = []
+    o = np.asarray(obs)
+    if o.dtype.kind in "fc" and not np.isfinite(o).all():
+        bad.append("observation")
+    if not math.isfinite(float(reward)):
+        bad.append("reward")
+    return bad
+
+
+class MetricSums:
+    """Running sums of the update metrics since the last log row, kept on the device (no host sync per update).
+
+    The trainers used to keep every update's metric dict until the row was written. With the compiled fused-kernel
+    update, each retained dict kept about 2 MB of host memory alive (measured: 2.3 MB per update at model_size=1,
+    0.1 MB without the fused kernels, nothing with running sums), so the ``seed_steps`` pretraining updates of one
+    episode grew a model_size=1 run to 6.7 GB. Summing as they arrive lets each update's outputs go at once."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def append(self, metrics: dict[str, torch.Tensor]) -> None:
+        if not self.sums:
+            self.sums = {k: v.detach().float().clone() for k, v in metrics.items()}
+        else:
+            for k, v in metrics.items():
+                self.sums[k] = self.sums[k] + v.detach().float()
+        self.count += 1
+
+    def clear(self) -> None:
+        self.sums, self.count = {}, 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def means(self) -> dict[str, float]:
+        """Mean of each metric; one host sync for all of them (stacked on the device, then read back)."""
+        if not self.count:
+            return {}
+        keys = list(self.sums)
+        values = (torch.stack([self.sums[k] for k in keys]) / self.count).tolist()
+        return dict(zip(keys, values, strict=True))
+
+
+def _metric_means(metrics: MetricSums) -> dict[str, float]:
+    return metrics.means()
+
+
+__all__ = ["MetricSums", "NonFiniteError", "TrainResult", "nonfinite_parts", "reset_seed", "set_seed", "to_tensor"]
