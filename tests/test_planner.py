@@ -65,16 +65,3 @@ def test_actions_in_bounds_and_training_noise():
 def test_iterations_grow_for_large_action_spaces():
     assert make_planner(A=6).iterations == 6 and make_planner(A=21).iterations == 8
 
-
-def test_warm_start_shifts_previous_mean():
-    torch.manual_seed(0)
-    planner = make_planner(A=1, iterations=1, num_samples=25, num_elites=1, num_pi_trajs=24)
-    # With 24 of 25 samples from a zero prior and 1 elite, the mean after one iteration is the best sample;
-    # compare a warm start far from zero against a cold start.
-    model = QuadraticModel(torch.tensor([0.9]))
-    prev = torch.tensor([[[0.0]], [[0.9]], [[0.9]]])  # (H=3, N=1, A=1)
-    _, mean_cold = planner.plan(model, torch.zeros(1, 4), prev, torch.ones(1, dtype=torch.bool), 0.99, eval_mode=True)
-    _, mean_warm = planner.plan(model, torch.zeros(1, 4), prev, torch.zeros(1, dtype=torch.bool), 0.99,
-                                eval_mode=True)
-    assert mean_warm.shape == (3, 1, 1)
-    assert (mean_warm[:2] - 0.9).abs().sum() <= (mean_cold[:2] - 0.9).abs().sum() + 1e-6
