@@ -222,7 +222,7 @@ class TDMPC2:
                 if self._cudagraphs:
                     torch.compiler.cudagraph_mark_step_begin()
                 action, mean = self._plan_fn(
-                    self.model, z, self._prev_mean, t0, self._task_discount(task, 3), task, noise_free
+                    self.model, z, self._prev_mean, t0, self._task_discount(task, 3), task, noise_free, eval_mode
                 )
                 # A copy: CUDA-graph outputs are overwritten by the next replay, and the mean is the next input.
                 self._prev_mean = mean.clone() if self._cudagraphs else mean

@@ -125,6 +125,11 @@ class Config:
     min_std: float = 0.05
     max_std: float = 2.0
     temperature: float = 0.5
+    # ours: test-time regularization of the paper's appendix ("Test-Time Regularization for Offline RL"): planning
+    # subtracts u_h = c * |avg_n q_n| * std_n q_n of the Q-ensemble at every step of a trajectory. 0: off (the
+    # paper's main results); the paper recommends c = 0.01 for offline multitask models
+    uncertainty_coef: float = 0.0
+    uncertainty_train: bool = False  # also penalize when planning to collect data (default: evaluation only)
 
     # actor
     log_std_min: float = -10.0
@@ -253,6 +258,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "discount_denom": (0.0, math.inf, False, False),
     "dropout": (0.0, 1.0, True, False),
     "temperature": (0.0, math.inf, False, False),
+    "uncertainty_coef": (0.0, math.inf, True, False),
     "min_std": (0.0, math.inf, False, False),
     "max_std": (0.0, math.inf, False, False),
     "entropy_coef": (0.0, math.inf, True, False),
@@ -311,6 +317,9 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
     "min_std": (_PLAN, "lower bound of the MPPI standard deviation"),
     "max_std": (_PLAN, "upper bound and initial value of the MPPI standard deviation"),
     "temperature": (_PLAN, "MPPI weighting exp(temperature x (value - max value))"),
+    "uncertainty_coef": (_PLAN, "test-time regularization c (paper appendix): planning subtracts "
+                                "c x |mean Q| x std Q of the Q-ensemble at each step; 0: off, 0.01: the paper's"),
+    "uncertainty_train": (_PLAN, "apply uncertainty_coef also when planning to collect data (false: evaluation only)"),
     # optimization
     "steps": (_OPT, "agent steps of online training (frames = steps x action repeat); updates when offline"),
     "batch_size": (_OPT, "sub-trajectories per update (task sets: 1024 unless given)"),

@@ -17,7 +17,8 @@ class MPPI:
     """Model predictive path integral control with ``num_pi_trajs`` policy-prior proposals.
 
     Args:
-        cfg: planning keys (horizon, iterations, num_samples, num_elites, num_pi_trajs, min/max_std, temperature).
+        cfg: planning keys (horizon, iterations, num_samples, num_elites, num_pi_trajs, min/max_std, temperature,
+            uncertainty_coef, uncertainty_train).
         action_dim: A; with A >= 20 two extra iterations are run.
     """
 
@@ -30,24 +31,54 @@ class MPPI:
         self.min_std, self.max_std = cfg.min_std, cfg.max_std
         self.temperature = cfg.temperature
         self.action_dim = action_dim
+        self.uncertainty_coef = float(cfg.uncertainty_coef)
+        self.uncertainty_train = bool(cfg.uncertainty_train)
+        if self.uncertainty_coef > 0 and cfg.num_q < 2:
+            raise ValueError("uncertainty_coef > 0 needs the spread of at least 2 Q-functions (num_q >= 2)")
+
+    @staticmethod
+    def uncertainty(
+        model: WorldModel, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None, coef: float
+    ) -> torch.Tensor:
+        """Test-time uncertainty penalty of the paper's appendix (Eq. appendix-uncertainty), (..., 1):
+
+            u = c * |avg([q_1, ..., q_N])| * std([q_1, ..., q_N])
+
+        over all N = num_q Q-functions at (z, a); std is torch's default (unbiased, N - 1). The equation writes
+        avg(q); the text scales "by the (magnitude of) mean value predictions", so we take |avg| (the same for
+        non-negative values; with avg < 0 the plain product would reward disagreement instead of penalizing it).
+        """
+        q = tmath.two_hot_inv(model.q_logits(z, a, task), model.bins)  # (M, ..., 1) float32
+        return coef * q.mean(0).abs() * q.std(0)
 
     def estimate_value(
         self, model: WorldModel, z: torch.Tensor, actions: torch.Tensor, task: torch.Tensor | None,
         discount: torch.Tensor | float, paired: dict[str, torch.Tensor] | None = None,
+        uncertainty_coef: float = 0.0,
     ) -> torch.Tensor:
-        """Discounted H-step model return plus the terminal Q value (paper Eq. 8).
+        """Discounted H-step model return plus the terminal Q value (paper Eq. 8), minus the uncertainty
+        penalties of Eq. appendix-mppi-uncertainty when ``uncertainty_coef`` > 0.
 
         Args:
             z: (N, S, L) start latents (one per sample). actions: (H, N, S, A). task: (N, 1) or None.
             discount: float, or (N, 1, 1) per-task discounts.
             paired: ``model.paired_weights()`` (fused CPU kernels), built once per planning call.
+            uncertainty_coef: c of :meth:`uncertainty`, a Python float: 0 (the default) traces exactly the
+                unpenalized computation.
         Returns:
             (N, S, 1) values.
         """
         G = torch.zeros(*z.shape[:-1], 1, device=z.device)
         disc: torch.Tensor | float = 1.0
         alive = torch.ones_like(G)
+        # Eq. appendix-mppi-uncertainty: gamma^H Q(z_H, a_H) - u_H + sum_{h=0}^{H-1} (gamma^h R(z_h, a_h) - u_h).
+        # Our reading: u_h is subtracted at every step h = 0..H-1 (at the sampled (z_h, a_h), before the step) and
+        # at the terminal (z_H, pi(z_H)), *undiscounted* (the equation discounts R and Q but not u). Like the
+        # rewards, a step's penalty is dropped once the rollout is predicted to have terminated (episodic tasks).
+        penalize = uncertainty_coef > 0  # Python float: decided at trace time, never on tensor values
         for t in range(self.horizon):
+            if penalize:
+                G = G - alive * self.uncertainty(model, z, actions[t], task, uncertainty_coef)
             z, r = model.next_and_reward(z, actions[t], task, paired)
             G = G + disc * alive * r
             disc = disc * discount
@@ -56,6 +87,8 @@ class MPPI:
                 done = (torch.sigmoid(model.termination_logits(z, task).float()) > 0.5).float()
                 alive = alive * (1 - done)
         a, _ = model.pi(z, task)
+        if penalize:
+            G = G - alive * self.uncertainty(model, z, a, task, uncertainty_coef)
         return G + disc * alive * model.q_value(z, a, task, reduce="avg")
 
     @torch.no_grad()
@@ -68,6 +101,7 @@ class MPPI:
         discount: torch.Tensor | float,
         task: torch.Tensor | None = None,
         eval_mode: bool = False,
+        evaluating: bool | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Plan one action per state.
 
@@ -76,6 +110,9 @@ class MPPI:
             t0: (N,) bool, true at the first step of an episode (no warm start).
             discount: float or (N, 1, 1). task: (N,) task ids or None.
             eval_mode: no exploration noise on the executed action.
+            evaluating: planning for evaluation (the uncertainty penalty applies; in training only with
+                ``uncertainty_train``); None: the same as ``eval_mode`` (the agent passes it apart, since evaluation
+                with ``eval_noise=true`` plans with noise).
         Returns:
             action (N, A) in [-1, 1] and the new mean (H, N, A) to pass back as ``prev_mean`` next step.
         """
@@ -100,6 +137,8 @@ class MPPI:
         mean = torch.where(t0.view(1, N, 1), torch.zeros_like(shifted), shifted)
         std = torch.full((H, N, A), self.max_std, device=z.device)
         paired = model.paired_weights()
+        evaluating = eval_mode if evaluating is None else evaluating
+        coef = self.uncertainty_coef if (evaluating or self.uncertainty_train) else 0.0
         for _ in range(self.iterations):
             noise = torch.randn(H, N, S - P, A, device=z.device)
             actions = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
@@ -107,7 +146,8 @@ class MPPI:
                 actions = torch.cat([pi_actions.to(actions.dtype), actions], dim=2)  # (H, N, S, A)
             if mask is not None:
                 actions = actions * mask
-            value = self.estimate_value(model, zs, actions, task_b, discount, paired).nan_to_num(0.0).squeeze(-1)
+            value = self.estimate_value(model, zs, actions, task_b, discount, paired, coef)
+            value = value.nan_to_num(0.0).squeeze(-1)
             elite_value, elite_idx = torch.topk(value, E, dim=1)  # (N, E)
             elite_actions = actions.gather(2, elite_idx.view(1, N, E, 1).expand(H, N, E, A))
             score = torch.exp(self.temperature * (elite_value - elite_value.max(1, keepdim=True).values))
