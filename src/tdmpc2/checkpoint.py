@@ -40,9 +40,8 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used with the current configuration; the message says what differs."""
 
 
-def atomic_save(obj: Any, path: str | Path) -> None:
-    """torch.save to ``path`` atomically (temp file + fsync + rename)."""
-    path = Path(path)
+def _save_temp(obj: Any, path: Path) -> str:
+    """torch.save ``obj`` to a fsynced temporary file next to ``path``; returns its name (removed on failure)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -50,6 +49,18 @@ def atomic_save(obj: Any, path: str | Path) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return tmp
+
+
+def atomic_save(obj: Any, path: str | Path) -> None:
+    """torch.save to ``path`` atomically (temp file + fsync + rename)."""
+    path = Path(path)
+    tmp = _save_temp(obj, path)
+    try:
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -80,13 +91,8 @@ def save_rotating(obj: Any, path: str | Path) -> None:
     old one is hard-linked (copied where links are unsupported) to the previous name, then the new one is renamed
     over ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = _save_temp(obj, path)
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
         if path.is_file():
             prev = previous_path(path)
             fd2, prev_tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{prev.name}.", suffix=".tmp")
