@@ -63,11 +63,12 @@ def cpu_has_bf16() -> bool:
 def resolve_fast_path(cfg: Config, device: torch.device | None = None) -> Config:
     """Replace compile=auto (None) and dtype=auto by the measured fastest setting for the device.
 
-    CPU: compile=true (BENCHMARKS.md: 2.5-2.75x float32 eager on plan+update at model sizes 1, 5 and 19; the same
+    CPU: compile=true (with bf16 2.2-2.4x float32 eager on plan+update at model sizes 1, 5 and 19 on an AVX-512/AMX
+    CPU, 1.6x in float32 on an AVX2 one, BENCHMARKS.md; the same
     learning as float32 eager on cartpole-balance and cartpole-swingup, 3 seeds each), with bfloat16 autocast where
     the CPU has bf16 instructions. GPU and other devices: float32 eager, the reference's numerics, until the GPU
     paths are measured. fused_kernels=auto: our C++ LayerNorm kernels wherever compile is on on a CPU and they build
-    with a vector path, AVX-512 or AVX2 (about 1.8x on top of compile + bf16 with AVX-512, BENCHMARKS.md; their
+    with a vector path, AVX-512 or AVX2 (about 2x on top of compile + bf16 with AVX-512, BENCHMARKS.md; their
     portable scalar loops are slower than inductor's code). Explicit values win.
     """
     device = device or resolve_device(cfg.device)
@@ -152,14 +153,14 @@ class TDMPC2:
             else:
                 # On the CPU the Python wrapper that launches the fused kernels costs about a third of a planning
                 # call (hundreds of small kernels); inductor's C++ wrapper removes it: model_size=1 planning
-                # 77 -> 51 ms (BENCHMARKS.md), at the price of a longer first compile (cached across runs).
+                # 77 -> 51 ms (on an AVX-512/AMX CPU), at the price of a longer first compile (cached across runs).
                 opts = dict(options={"cpp_wrapper": True})
             # dynamic=False: one static graph per shape. Planning sees two batch sizes (N training envs, 1 for
             # evaluation); static kernels for each beat one dynamic-shape graph.
             self._plan_fn = torch.compile(self.planner.plan, dynamic=False, **opts)
             if self.device.type == "cpu":
                 # The losses draw the Q-ensemble dropout masks with ATen's random kernels instead of inductor's
-                # generated per-element RNG: model_size=1 update 57 -> 48 ms on this 2-core CPU (BENCHMARKS.md),
+                # generated per-element RNG: model_size=1 update 57 -> 48 ms on a 2-core AVX-512/AMX CPU,
                 # and the compiled update then consumes the same random stream as the eager one.
                 opts = dict(options={**opts["options"], "fallback_random": True})
             if spec.multitask and self.device.type == "cpu":

@@ -122,7 +122,7 @@ def select_members(p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
 
     (A one-hot matmul in place of the gather was tried, so that inductor would not fuse indirect loads into the
     LayerNorm kernels; a quiet A/B at model_size=5 showed no difference: planning 101 vs 104 ms, update 124 vs
-    123 ms, BENCHMARKS.md. The plain gather stays.)"""
+    123 ms. The plain gather stays.)"""
     return p.index_select(0, members)
 
 
