@@ -352,7 +352,8 @@ where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
 process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below.
-Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs.
+Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs; a run
+still in progress shows the frames it has reached and its wall time so far.
 
 {table}
 
@@ -367,10 +368,10 @@ runs) and, where published, SAC (green) and DreamerV3 (purple). The published cu
 
 ## Reproduce
 
-Each run is resumable: the same command continues it from its last checkpoint (the replay buffer is part of the
-checkpoint). Results land in `benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`,
-`train.csv`, `config.json`, `machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report
---parity`.
+Each run is resumable: the same command continues it from its last checkpoint (the replay buffer, kept in the run
+folder, is part of the run's state). Results land in
+`benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`, `train.csv`, `config.json`,
+`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`.
 
 ```bash
 {commands}
