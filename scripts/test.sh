@@ -14,4 +14,5 @@ if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 ruff check src tests benchmarks
+mypy  # src/tdmpc2; configuration in pyproject.toml [tool.mypy]
 python -m pytest -q "$@"

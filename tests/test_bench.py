@@ -1,10 +1,13 @@
 """`tdmpc2 bench` reports what it promises (shapes of the report, not timings: tests never time anything)."""
 
+import pytest
+
 from tdmpc2.bench import bench_agent
 
 from .conftest import tiny_overrides
 
 
+@pytest.mark.slow  # a training loop
 def test_bench_reports_plan_update_flops_and_loop():
     r = bench_agent(["task=cartpole-balance", *tiny_overrides()], repeats=1, loop_steps=1000)
     for key in ("plan_ms", "update_ms", "plan_gflop", "update_gflop", "est_agent_steps_per_s",

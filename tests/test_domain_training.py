@@ -30,8 +30,9 @@ from tdmpc2.trainer import OnlineTrainer
 
 from .conftest import tiny_overrides
 
-# ManiSkill 3.0.1 + numpy 2: np.isnan on a torch tensor warns on every step (harmless).
-pytestmark = pytest.mark.filterwarnings("ignore:__array_wrap__ must accept:DeprecationWarning")
+# slow: every test here trains on a real simulator (Meta-World, MyoSuite, ManiSkill, Gymnasium MuJoCo, a user
+# env). ManiSkill 3.0.1 + numpy 2: np.isnan on a torch tensor warns on every step (harmless).
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore:__array_wrap__ must accept:DeprecationWarning")]
 
 # Parameters that every component of the world model and the policy has; an update must move all of them.
 TRAINED_KEYS = {"encoder.0.weight", "dynamics.0.weight", "reward.2.weight", "Qs.layers.2.weight", "pi_net.2.weight"}

@@ -88,6 +88,7 @@ def _raw_metaworld(name: str, seed: int):
     return env
 
 
+@pytest.mark.slow
 def test_metaworld_mujoco4_patch(mw):
     """The reset_mocap_welds fix is installed at import, is needed on mujoco 4, and sets the weld data."""
     import mujoco
@@ -106,6 +107,7 @@ def test_metaworld_mujoco4_patch(mw):
     env.close()
 
 
+@pytest.mark.slow
 def test_metaworld_all_tasks(mw):
     """All 50 tasks build, map to v3 names, and have the paper's dims (39, 4) and the reference settings."""
     assert len(METAWORLD_TASKS) == 50
@@ -123,6 +125,7 @@ def test_metaworld_all_tasks(mw):
         env.close()
 
 
+@pytest.mark.slow
 def test_metaworld_seeding_and_random_goals(mw):
     """Same seed: same first obs and goal sequence; a new goal each episode; another seed: other goals."""
 
@@ -144,6 +147,7 @@ def test_metaworld_seeding_and_random_goals(mw):
     env.close()
 
 
+@pytest.mark.slow
 def test_metaworld_action_repeat_matches_raw_env(mw):
     """Reset = raw reset + one discarded zero step; each agent step = 2 raw steps with summed reward; the
     episode is truncated (not terminated) at agent step 100."""
@@ -169,6 +173,7 @@ def test_metaworld_action_repeat_matches_raw_env(mw):
     raw.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("odd", [True, False])
 def test_metaworld_success_is_flag_at_final_inner_step(mw, monkeypatch, odd):
     """With success faked on every other simulator step, the agent step reports the 2nd inner step's flag."""
@@ -189,6 +194,7 @@ def test_metaworld_success_is_flag_at_final_inner_step(mw, monkeypatch, odd):
     env.close()
 
 
+@pytest.mark.slow
 def test_metaworld_render(mw):
     """render(): corner2 moved to [0.75, 0.075, 0.7]; the upside-down camera image is flipped vertically."""
     env, _ = make_env(cfg_for("mw-reach"))
@@ -216,6 +222,7 @@ def myo():
     return importlib.import_module("tdmpc2.envs.myosuite")
 
 
+@pytest.mark.slow
 def test_myosuite_all_tasks(myo):
     """The 10 tasks build with MyoSuite 3's dims and the reference settings (no repeat, 100 steps)."""
     assert set(MYOSUITE_TASKS) == set(myo.TASKS) == set(MYOSUITE_DIMS)
@@ -230,6 +237,7 @@ def test_myosuite_all_tasks(myo):
         env.close()
 
 
+@pytest.mark.slow
 def test_myosuite_seeding(myo):
     """Same seed: same first obs (also of the 2nd episode); another seed: another random target."""
 
@@ -245,6 +253,7 @@ def test_myosuite_seeding(myo):
     assert not np.allclose(a[0], c[0])
 
 
+@pytest.mark.slow
 def test_myosuite_time_limit_ignores_env_done_and_success_is_solved(myo):
     """myo-pen-twirl's own horizon is 50 steps and it may terminate: both are ignored, the episode runs 100
     agent steps and ends truncated; success equals MyoSuite's ``solved`` at each step."""
@@ -258,6 +267,7 @@ def test_myosuite_time_limit_ignores_env_done_and_success_is_solved(myo):
     env.close()
 
 
+@pytest.mark.slow
 def test_myosuite_render(myo):
     """render(): hand_side_inter camera through mujoco.Renderer on env.unwrapped.model/data."""
     env, _ = make_env(cfg_for("myo-key-turn"))
@@ -290,6 +300,7 @@ def _raw_maniskill(env_id: str, control_mode: str):
     return gym.make(env_id, obs_mode="state", control_mode=control_mode, render_backend="cpu")
 
 
+@pytest.mark.slow
 def test_maniskill_dims_and_spec(ms):
     """pick-cube / lift-cube / stack-cube: numpy (D,) float32 obs, [-1, 1] actions, reference settings."""
     for task, (obs_dim, act_dim) in MANISKILL_DIMS.items():
@@ -307,6 +318,7 @@ def test_maniskill_dims_and_spec(ms):
         env.close()
 
 
+@pytest.mark.slow
 def test_maniskill_any_env_id_and_unknown(ms):
     """maniskill/<EnvId> builds any registered env with its default control mode; a typo gets suggestions."""
     env, spec = make_env(cfg_for("maniskill/PushCube-v1"))
@@ -316,6 +328,7 @@ def test_maniskill_any_env_id_and_unknown(ms):
         make_env(cfg_for("maniskill/PushCub-v1"))
 
 
+@pytest.mark.slow
 def test_maniskill_seeding_and_action_repeat(ms):
     """First reset uses cfg.seed (same as the raw env's reset(seed)); later episodes are reproducible too;
     each agent step = 2 raw steps with summed reward; truncated (not terminated) at agent step 100."""
@@ -347,6 +360,7 @@ def test_maniskill_seeding_and_action_repeat(ms):
     env3.close()
 
 
+@pytest.mark.slow
 def test_maniskill_success_final_step_no_termination_fail_terminates(ms, monkeypatch):
     """Success is the flag at the 2nd inner step and does not terminate; a failure flag terminates."""
     torch = pytest.importorskip("torch")
@@ -376,6 +390,7 @@ def test_maniskill_success_final_step_no_termination_fail_terminates(ms, monkeyp
     env.close()
 
 
+@pytest.mark.slow
 def test_maniskill_asset_download_error_is_clear(ms, monkeypatch):
     """pick-ycb without its assets and without network: a RuntimeError that says to download them."""
     if not ms.missing_assets("PickSingleYCB-v1"):
@@ -392,6 +407,7 @@ def test_maniskill_asset_download_error_is_clear(ms, monkeypatch):
     assert os.environ["MS_SKIP_ASSET_DOWNLOAD_PROMPT"] == "1"  # no interactive prompt
 
 
+@pytest.mark.slow
 def test_maniskill_no_vulkan_is_clear_error(ms_module, monkeypatch):
     """Without a Vulkan device make_env raises a RuntimeError pointing to install_vulkan_cpu.sh."""
     monkeypatch.setattr(ms_module, "vulkan_error", lambda: "RuntimeError: failed to find a rendering device")
@@ -399,6 +415,7 @@ def test_maniskill_no_vulkan_is_clear_error(ms_module, monkeypatch):
         make_env(cfg_for("pick-cube"))
 
 
+@pytest.mark.slow
 def test_maniskill_configure_vulkan_uses_private_folder(ms_module, monkeypatch, tmp_path):
     """With VK_ICD_FILENAMES unset and the install script's folder present, the adapter points Vulkan at it;
     a user's own VK_ICD_FILENAMES is left alone."""

@@ -110,6 +110,7 @@ def counting_run(tmp_path_factory):
     return trainer, result, initial, work
 
 
+@pytest.mark.slow
 def test_terminating_env_trains_episodic_by_default(counting_run):
     """episodic unset + a Gymnasium env: termination head, a trained termination loss, updates that moved it."""
     trainer, result, initial, work = counting_run
@@ -124,6 +125,7 @@ def test_terminating_env_trains_episodic_by_default(counting_run):
     assert "termination_f1" in logged[-1]
 
 
+@pytest.mark.slow
 def test_stored_episodes_terminated_only_at_terminal_row(counting_run):
     """Variable-length episodes; terminated == 1 exactly at the last row of terminated episodes, 0 in every
     row of truncated ones; the buffer agrees with train.csv and with the env's own (episode id, t)."""
@@ -158,6 +160,7 @@ def test_stored_episodes_terminated_only_at_terminal_row(counting_run):
     assert len(lengths) >= 5 and kinds == {True, False}
 
 
+@pytest.mark.slow
 def test_sampled_slices_never_cross_episode_boundaries(counting_run):
     """The trainer's buffer, and fresh buffers of both sampling modes (one small enough to wrap and evict),
     only ever sample slices inside one episode; terminal transitions do get sampled."""
@@ -187,6 +190,7 @@ def test_sampled_slices_never_cross_episode_boundaries(counting_run):
     assert not sampled_ids & short_ids
 
 
+@pytest.mark.slow
 def test_hopper_random_actions_terminate_and_are_stored(tmp_path):
     """gym/Hopper-v5 falls under random actions: episodic by default, every stored episode ends with
     terminated == 1 in its last row only, and episode lengths vary."""
@@ -207,6 +211,7 @@ def test_hopper_random_actions_terminate_and_are_stored(tmp_path):
     assert all(float(r["episode_terminated"]) == 1.0 for r in log)
 
 
+@pytest.mark.slow
 def test_dmcontrol_with_episodic_false_trains(tmp_path):
     """cartpole-balance with episodic=false: no termination head, zero termination loss, weights updated."""
     cfg = parse_overrides([*tiny_overrides(), "task=cartpole-balance", "episodic=false", "steps=510",

@@ -78,6 +78,7 @@ def test_bf16_update_matches_float32():
     assert torch.allclose(w_ref, w_fast, atol=1e-3)
 
 
+@pytest.mark.slow  # torch.compile: minutes on a CPU
 def test_compiled_update_and_plan_match_eager():
     """compile=true: the same losses, weights and plan as eager float32, with no graph breaks and no recompiles
     across calls (so the hot paths stay free of host syncs and Python branching on tensor values)."""
@@ -136,6 +137,7 @@ def test_cuda_matches_cpu():
 
 
 @pytest.mark.gpu
+@pytest.mark.slow  # compiles
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_graphs_compile_path():
     """compile=true on CUDA (CUDA graphs): metrics of earlier updates and plan means stay valid across replays."""

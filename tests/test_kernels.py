@@ -219,6 +219,7 @@ def test_fused_agent_with_dropout_trains():
         assert not torch.equal(before[name], after[name]), name
 
 
+@pytest.mark.slow  # torch.compile
 def test_fused_compiled_bf16_no_graph_breaks():
     """The CPU default (compile, bf16, fused kernels): close to float32 eager, no graph breaks, no recompiles."""
     from torch._dynamo.utils import counters
@@ -257,6 +258,7 @@ def test_fused_next_and_reward_equals_the_two_mlps(multitask):
         assert g.shape == w.shape and torch.allclose(g, w, atol=1e-5)
 
 
+@pytest.mark.slow  # a subprocess
 def test_without_a_compiler_the_model_falls_back_to_torch(tmp_path):
     """No C++ compiler: one warning, fused_kernels=auto resolves to false, fused_kernels=true names the problem."""
     import subprocess
@@ -281,6 +283,7 @@ def test_without_a_compiler_the_model_falls_back_to_torch(tmp_path):
     assert "not available" in proc.stderr
 
 
+@pytest.mark.slow  # two C++ builds
 @pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86 compiler flags")
 @pytest.mark.parametrize("flags,width", [("-mno-avx512f", 8), ("-mno-avx512f -mno-avx2 -mno-fma", 0)])
 def test_avx2_and_scalar_builds_match(tmp_path, flags, width):

@@ -42,6 +42,7 @@ def test_multitask_env_pads_observations_and_slices_actions():
     env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs tdmpc2[metaworld]")
 def test_mt80_includes_metaworld_tasks_with_success():
     env, spec = make_env(parse_overrides(["task=mt80"]))
@@ -97,6 +98,7 @@ def _offline_args(data_dir, work, **extra):
     return tiny_overrides(**{**keys, **extra})
 
 
+@pytest.mark.slow
 def test_dataset_rows_become_episodes_with_task_ids(dataset):
     cfg = parse_overrides(_offline_args(dataset, "unused"))
     _, spec = make_env(cfg)
@@ -111,6 +113,7 @@ def test_dataset_rows_become_episodes_with_task_ids(dataset):
     assert torch.isfinite(batch.reward).all()  # the dummy step-0 rewards are never sampled
 
 
+@pytest.mark.slow
 def test_offline_training_updates_weights_logs_and_evaluates(dataset, tmp_path, capsys):
     trainer = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path)))
     before = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
@@ -132,6 +135,7 @@ def test_offline_training_updates_weights_logs_and_evaluates(dataset, tmp_path, 
     assert "mt30: normalized score" in out and (tmp_path / "ev" / "eval.json").is_file()
 
 
+@pytest.mark.slow
 def test_offline_run_resumes_from_its_checkpoint(dataset, tmp_path):
     OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=10))).train()
     with open(tmp_path / "train.csv", "a") as f:  # a row written after the checkpoint by a run that was killed
@@ -157,6 +161,7 @@ def test_dataset_errors_say_what_is_wrong(tmp_path):
         OfflineTrainer(parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path)))
 
 
+@pytest.mark.slow
 def test_official_multitask_checkpoint_evaluates(tmp_path, capsys):
     """`evaluate task=mt30 model_size=... checkpoint=<official file>` as with the reference's evaluate.py: a state
     dict in the official key format (current layout, with task embedding and action masks) loads and evaluates."""
@@ -189,6 +194,7 @@ def pretrained(dataset, tmp_path_factory):
     return work / "models" / "final.pt"
 
 
+@pytest.mark.slow
 def test_finetuning_starts_from_the_multitask_model_and_trains(pretrained, tmp_path, capsys):
     from tdmpc2.checkpoint import load_file
     from tdmpc2.trainer import OnlineTrainer
@@ -216,6 +222,7 @@ def test_finetuning_starts_from_the_multitask_model_and_trains(pretrained, tmp_p
     assert "cartpole-swingup: reward" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_finetuning_errors_are_clear(pretrained, tmp_path, capsys):
     base = tiny_overrides(finetune=pretrained)
     assert main(["train", *base, "task=dog-run"]) == 2
@@ -226,6 +233,7 @@ def test_finetuning_errors_are_clear(pretrained, tmp_path, capsys):
     assert "does not match this model" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
     """The batched multitask evaluation (one planning call for all tasks per step) gives each task what evaluating
     it alone gives: with the deterministic policy mean (mpc=false) the same episodes, up to float rounding."""
@@ -250,7 +258,10 @@ def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
 
 def test_half_precision_chunks_stay_half_and_sample_float32(tmp_path):
     n, T = 3, 501
-    torch.save({"obs": torch.randn(n, T, 24).half(), "action": torch.rand(n, T, 6).half(),
+    # task 4 (reacher-easy) has 6 obs and 2 action dims: the padded ones are zero, as the load checks
+    obs, action = torch.zeros(n, T, 24), torch.zeros(n, T, 6)
+    obs[..., :6], action[..., :2] = torch.randn(n, T, 6), torch.rand(n, T, 2)
+    torch.save({"obs": obs.half(), "action": action.half(),
                 "reward": torch.rand(n, T).half(), "task": torch.full((n, T), 4)}, tmp_path / "chunk_0.pt")
     cfg = parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path))
     _, spec = make_env(cfg)
@@ -261,6 +272,7 @@ def test_half_precision_chunks_stay_half_and_sample_float32(tmp_path):
     assert torch.all(batch.task == 4)
 
 
+@pytest.mark.slow
 def test_offline_training_stops_at_a_safe_point_and_resumes(dataset, tmp_path):
     """SIGTERM in the 13th offline update: it completes, the run stops with a checkpoint at update 13 (the
     evaluation at 10 recorded once, its 10.pt kept); the resumed run does the remaining 7 and evaluates 20."""

@@ -25,6 +25,7 @@ def _frames_after(render: str, steps: int = 5) -> tuple[np.ndarray, np.ndarray]:
     return obs[-3:], state
 
 
+@pytest.mark.slow  # renders
 def test_default_render_is_dm_control_physics_render():
     """With the defaults, the frame the agent sees is exactly what dm_control's physics.render gives for the same
     state of a freshly loaded suite task (the reference's pixels: MSAA, shadows, reflections)."""
@@ -40,6 +41,7 @@ def test_default_render_is_dm_control_physics_render():
     np.testing.assert_array_equal(frame, expected)
 
 
+@pytest.mark.slow  # renders
 def test_fast_render_gives_other_images_of_the_same_state():
     reference, state_ref = _frames_after("reference")
     fast, state_fast = _frames_after("fast")

@@ -30,6 +30,9 @@ from tdmpc2.trainer import OnlineTrainer
 
 from .conftest import tiny_overrides
 
+# Every test here is a training run (interrupts, resumes, non-finite numbers in a live run).
+pytestmark = pytest.mark.slow
+
 SHORT = "cartpole-short"
 NAN_TASK = "cartpole-nan"
 # (kind, episode, step): the NaN env returns a non-finite `kind` at that step (1-based) of that episode (1-based).
@@ -170,27 +173,36 @@ def test_sigterm_during_an_update_stops_at_the_next_safe_point_and_resumes(tmp_p
 
 
 def test_stop_during_evaluation_redoes_it_on_resume(tmp_path):
-    """SIGINT while the evaluation due at agent step 100 (run at the boundary at 120) plans: the episode
-    finishes, the evaluation is not recorded, the checkpoint is consistent; the resumed run evaluates it once."""
-    trainer = trainer_for(tmp_path, "eval_episodes=2")
+    """SIGINT while the evaluation due at agent step 100 (run at the boundary at 120) plans: the evaluation is
+    abandoned at its next agent step and not recorded, the checkpoint is consistent and holds the random states of
+    before the evaluation; the resumed run evaluates it once and ends exactly as an uninterrupted run."""
+    trainer = trainer_for(tmp_path / "part")
     calls = [0]
     step = trainer.eval_env.step
 
     def eval_step(action):
         calls[0] += 1
-        if calls[0] == 80 + 5:  # the second evaluation, 5 steps in
+        if calls[0] == 40 + 5:  # the second evaluation, 5 steps in
             os.kill(os.getpid(), signal.SIGINT)
         return step(action)
 
     trainer.eval_env.step = eval_step
     assert trainer.train().interrupted
-    assert calls[0] == 80 + 40  # the first evaluation's 2 episodes, then one whole episode of the second
-    ckpt = ckpt_io.load_file(tmp_path / "models" / "checkpoint.pt")
+    assert calls[0] == 40 + 5  # the first evaluation's episode, then 5 steps of the second: abandoned
+    ckpt = ckpt_io.load_file(tmp_path / "part" / "models" / "checkpoint.pt")
     assert_consistent(ckpt)
     assert [e["agent_step"] for e in ckpt["trainer"]["evals"]] == [0]
     assert ckpt["trainer"]["step"] == 120
-    assert trainer_for(tmp_path, "resume=true", "eval_episodes=2").train().num_updates == 200
-    assert [int(r["agent_step"]) for r in rows(tmp_path / "eval.csv")] == [0, 120, 200]
+    rest = trainer_for(tmp_path / "part", "resume=true")
+    assert rest.train().num_updates == 200
+    assert [int(r["agent_step"]) for r in rows(tmp_path / "part" / "eval.csv")] == [0, 120, 200]
+    whole = trainer_for(tmp_path / "whole")
+    whole.train()
+    for k, v in whole.agent.model.state_dict().items():
+        assert torch.equal(v, rest.agent.model.state_dict()[k]), k
+    ev_a = [(int(r["agent_step"]), r["episode_reward"]) for r in rows(tmp_path / "whole" / "eval.csv")]
+    ev_b = [(int(r["agent_step"]), r["episode_reward"]) for r in rows(tmp_path / "part" / "eval.csv")]
+    assert ev_a == ev_b
 
 
 def test_second_signal_stops_at_once_without_saving(tmp_path):
@@ -213,9 +225,15 @@ def test_sigterm_exits_0_with_the_resume_line_and_resumes(tmp_path):
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = tmp_path / "train.csv"
-    # Stop once the second episode is logged (updates run from agent step 60).
-    while proc.poll() is None and not (log.is_file() and len(rows(log)) >= 2):
-        threading.Event().wait(0.1)
+    # Stop once the second episode is logged (updates run from agent step 60): an event, not a time. The timer only
+    # keeps a hung run from hanging the test suite.
+    guard = threading.Timer(1800, proc.kill)
+    guard.start()
+    try:
+        while proc.poll() is None and not (log.is_file() and len(rows(log)) >= 2):
+            threading.Event().wait(0.1)
+    finally:
+        guard.cancel()
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-2000:]
@@ -363,24 +381,9 @@ def test_nonfinite_update_stops_and_keeps_the_last_good_checkpoint(tmp_path):
 
 
 # -- checkpoint files ------------------------------------------------------------------------------------------
-def test_failed_write_keeps_previous_and_corrupt_latest_falls_back(tmp_path, monkeypatch, capsys):
-    path = tmp_path / "models" / "checkpoint.pt"
-    ckpt_io.save_rotating({"n": 1}, path)
-    ckpt_io.save_rotating({"n": 2}, path)
-    assert torch.load(ckpt_io.previous_path(path))["n"] == 1 and torch.load(path)["n"] == 2
-
-    def full_disk(obj, f, *args, **kwargs):
-        f.write(b"partial")
-        raise OSError(28, "No space left on device")
-
-    with monkeypatch.context() as m:
-        m.setattr(torch, "save", full_disk)
-        with pytest.raises(OSError, match="No space left"):
-            ckpt_io.save_rotating({"n": 3}, path)
-    assert torch.load(path)["n"] == 2 and torch.load(ckpt_io.previous_path(path))["n"] == 1
-    assert not list(path.parent.glob(".*.tmp"))
-
-    # A real run: two checkpoints, the latest corrupted -> resume from the previous one with a warning.
+def test_corrupt_latest_checkpoint_resumes_from_the_previous(tmp_path, capsys):
+    """A real run (the file-level behaviour is in test_checkpoint.py): two checkpoints, the latest corrupted ->
+    resume from the previous one with a warning."""
     work = tmp_path / "run"
     trainer = trainer_for(work)
     _stop_at_episode_end(trainer, 159)
@@ -412,7 +415,6 @@ def test_resume_refuses_architecture_changes_and_logs_other_changes(tmp_path, ca
 
 
 # -- compiled default path --------------------------------------------------------------------------------------
-@pytest.mark.slow
 def test_signals_on_the_compiled_default_path(tmp_path):
     """compile / dtype / fused_kernels at their defaults (compiled planner and losses, our C++ kernels where they
     build): SIGTERM while the compiled planner runs, SIGINT inside a compiled update, SIGTERM during an evaluation
@@ -439,13 +441,14 @@ def test_signals_on_the_compiled_default_path(tmp_path):
 
         return wrapped
 
-    # During planning: the 5th training planning call (agent step 65; the evaluation at step 0 made 40), from a
-    # thread while the compiled graph runs.
-    _, result = run(lambda t: signal_at_call(t.agent, "_plan_fn", 40 + 5, signal.SIGTERM))
+    # During planning: the 5th training planning call (agent step 65; the warm-up before the loop made 3, the
+    # evaluation at step 0 40), from a thread while the compiled graph runs.
+    _, result = run(lambda t: signal_at_call(t.agent, "_plan_fn", 3 + 40 + 5, signal.SIGTERM))
     assert result.interrupted and not result.forced and result.step == 66
     assert_consistent(ckpt_io.load_file(path))
-    # During an update (inside the compiled world-model loss): the 10th update after the resume.
-    _, result = run(lambda t: signal_at_call(t.agent, "_model_loss_fn", 10, signal.SIGINT), "resume=true")
+    # During an update (inside the compiled world-model loss): the 10th update after the resume (after the
+    # warm-up's call).
+    _, result = run(lambda t: signal_at_call(t.agent, "_model_loss_fn", 1 + 10, signal.SIGINT), "resume=true")
     assert result.interrupted and not result.forced and result.num_updates == 66 + 9
     assert_consistent(ckpt_io.load_file(path))
 
@@ -502,3 +505,47 @@ def test_evaluate_command_stops_between_episodes(tmp_path, monkeypatch, capsys):
     assert code == 0 and "stopped (SIGINT) after 1 of 3 episodes" in out
     assert f"{SHORT}: reward" in out and "(1 episodes)" in out
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_warm_up_compiles_and_leaves_no_trace():
+    """TDMPC2.warm_up runs the compiled planner (training and evaluation calls) and both compiled losses, and
+    leaves weights, optimizer states, gradients, the running scale, the warm-start means and the RNG as before."""
+    from tdmpc2.agent import TDMPC2
+    from tdmpc2.envs import make_env
+
+    cfg = parse_overrides([*tiny_overrides(compile="true", dtype="float32"), "task=cartpole-balance"])
+    _, spec = make_env(cfg)
+    agent = TDMPC2(cfg, spec)
+    calls = {name: signal_at_call(agent, name, 0) for name in ("_plan_fn", "_model_loss_fn", "_pi_loss_fn")}
+    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    optim = repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())
+    scale, mean, rng = agent.scale.value.clone(), agent.plan_mean.clone(), torch.get_rng_state()
+    agent.warm_up(2)
+    assert {k: c[0] for k, c in calls.items()} == {"_plan_fn": 3, "_model_loss_fn": 1, "_pi_loss_fn": 1}
+    for k, v in agent.model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert all(p.grad is None for p in agent.model.parameters())
+    assert (repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())) == optim
+    assert torch.equal(agent.scale.value, scale) and torch.equal(agent.plan_mean, mean)
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert not agent.model.training
+
+
+def test_a_signal_while_nothing_to_save_exits_at_once_with_code_0():
+    """StopRequest.nothing_to_save: SIGTERM (and SIGINT) inside the block end the process at once, exit code 0,
+    with the block's message, instead of waiting for the (long, uninterruptible) work in it to end."""
+    script = (
+        "import os, signal, threading\n"
+        "from tdmpc2.stop import StopRequest\n"
+        "stop = StopRequest()\n"
+        "with stop.handle_signals(), stop.nothing_to_save('while compiling: nothing to save'):\n"
+        "    os.kill(os.getpid(), signal.SIG{sig})\n"
+        "    threading.Event().wait(600)\n"
+        "print('not reached')\n"
+    )
+    for sig in ("TERM", "INT"):
+        done = subprocess.run([sys.executable, "-c", script.format(sig=sig)], capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert f"stopped (SIG{sig}) while compiling: nothing to save" in done.stderr
+        assert "not reached" not in done.stdout

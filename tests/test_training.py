@@ -6,7 +6,7 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import pytest
@@ -39,6 +39,7 @@ def trained(tmp_path_factory):
     return cfg, work, initial, result
 
 
+@pytest.mark.slow
 def test_training_runs_updates_and_changes_weights(trained):
     _, work, initial, result = trained
     assert result.step == 1000 and result.num_updates == 500 + 500
@@ -56,6 +57,7 @@ def test_training_runs_updates_and_changes_weights(trained):
     assert (work / "config.json").is_file() and (work / "models" / "final.pt").is_file()
 
 
+@pytest.mark.slow
 def test_checkpoint_is_complete_and_gives_identical_actions(trained):
     cfg, work, _, result = trained
     ckpt = ckpt_io.load_file(work / "models" / "final.pt")
@@ -73,12 +75,14 @@ def test_checkpoint_is_complete_and_gives_identical_actions(trained):
     assert torch.equal(other.scale.value, result.agent.scale.value)
 
 
+@pytest.mark.slow
 def test_evaluate_command(trained, capsys):
     _, work, _, _ = trained
     assert main(["evaluate", f"checkpoint={work / 'models' / 'final.pt'}", "eval_episodes=1"]) == 0
     assert "cartpole-balance: reward" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_mismatched_checkpoint_says_what_differs(trained, capsys):
     _, work, _, _ = trained
     code = main(["evaluate", f"checkpoint={work / 'models' / 'final.pt'}", "task=cartpole-balance",
@@ -87,29 +91,39 @@ def test_mismatched_checkpoint_says_what_differs(trained, capsys):
     assert code == 2 and "does not match" in err and "mlp_dim" in err
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill(tmp_path):
     """Kill the training process with SIGKILL after its first checkpoint; rerun with resume=true."""
-    args = [*tiny_overrides(), *RUN, "checkpoint_freq=500", "save_buffer=true", f"work_dir={tmp_path}"]
+    args = [*tiny_overrides(), *RUN, "checkpoint_freq=500", "save_buffer=true", f"work_dir={tmp_path / 'run'}"]
     cmd = [sys.executable, "-m", "tdmpc2", "train", *args]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    ckpt = tmp_path / "models" / "checkpoint.pt"
-    deadline = time.time() + 240
-    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert ckpt.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint"
+    ckpt = tmp_path / "run" / "models" / "checkpoint.pt"
+    with open(tmp_path / "stderr.txt", "w") as err:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    # Wait for the event, not for a time: the first checkpoint (written atomically, at agent step 500) appears,
+    # or the process ends. The timer only keeps a hung run from hanging the test suite.
+    guard = threading.Timer(1800, proc.kill)
+    guard.start()
+    try:
+        while not ckpt.exists() and proc.poll() is None:
+            threading.Event().wait(0.05)
+    finally:
+        guard.cancel()
+    assert ckpt.exists(), (tmp_path / "stderr.txt").read_text()[-2000:]
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     saved = ckpt_io.load_file(ckpt)
     assert saved["trainer"]["step"] == 500 and saved["buffer"] is not None
-    out = subprocess.run([*cmd, "resume=true"], env=env, capture_output=True, text=True, timeout=300)
+    # timeout: a hang guard only, far above the run's duration on any machine
+    out = subprocess.run([*cmd, "resume=true"], env=env, capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "resumed from" in out.stdout
-    evals = [int(r["agent_step"]) for r in rows(tmp_path / "eval.csv")]
+    run = tmp_path / "run"
+    evals = [int(r["agent_step"]) for r in rows(run / "eval.csv")]
     assert evals == [0, 500, 1000]  # nothing lost, nothing duplicated
-    final = ckpt_io.load_file(tmp_path / "models" / "final.pt")
+    final = ckpt_io.load_file(run / "models" / "final.pt")
     assert final["trainer"]["step"] == 1000 and final["trainer"]["num_updates"] == 1000
-    assert not list((tmp_path / "models").glob(".*.tmp"))  # no temp files left behind
+    assert not list((run / "models").glob(".*.tmp"))  # no temp files left behind
 
 
 def test_official_checkpoint_conversion_round_trip():
@@ -156,6 +170,7 @@ def test_describe_from_task_set_facts(capsys):
     assert "5,389,930" in out and "167,936" in out and "3,156,985" in out
 
 
+@pytest.mark.slow
 def test_pixel_observations_train(tmp_path):
     """obs=rgb: 64x64 renders with 3 stacked frames through the conv encoder; updates run and change weights."""
     args = [*tiny_overrides(num_channels=8, latent_dim=128), "obs=rgb", "task=cartpole-swingup", "steps=503",

@@ -118,6 +118,7 @@ def no_eval(trainer: OnlineTrainer) -> OnlineTrainer:
     return trainer
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("task", "num_envs", "per_env_steps", "backend"), [
     (TASK, 3, 40, "sync"),
     (TASK, 2, 40, "async"),
@@ -154,6 +155,7 @@ def test_vector_collection_equals_single_env_runs(tmp_path, task, num_envs, per_
         assert any(ep["terminated"][-1] == 0 for ep in episodes)  # truncated ones too
 
 
+@pytest.mark.slow
 def test_one_batched_plan_per_vector_step_with_per_env_warm_starts(tmp_path):
     """After the seed phase every vector step makes one act call for all 3 envs; t0[i] is true exactly at env i's
     episode start (t == 0), and each plan warm-starts from the previous vector step's plan, evaluations between
@@ -192,6 +194,7 @@ def test_one_batched_plan_per_vector_step_with_per_env_warm_starts(tmp_path):
         assert prev.shape == (agent.cfg.horizon, 3, 1) and torch.equal(prev, before)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("num_envs", "expected"), [
     (3, [0] * 10 + [30 + 2] + [3] * 9 + [1]),  # starts 0..27 seed phase; 30: pretraining (30) + 2; 60: step 60 only
     (4, [0] * 7 + [30 + 1] + [4] * 7 + [1]),  # start 28 covers agent steps 28..31: 30 and 31 count
@@ -215,6 +218,7 @@ def test_updates_per_vector_step(tmp_path, num_envs, expected):
     assert result.num_updates == sum(expected) == 60
 
 
+@pytest.mark.slow
 def test_dmcontrol_cartpole_two_envs_trains(tmp_path):
     """Real DMControl cartpole with num_envs=2: the first episodes (one per env) end at agent step 1000, the
     delayed pretraining (seed_steps + 1) runs then, 2 updates per vector step follow; weights change."""
@@ -239,6 +243,7 @@ def test_dmcontrol_cartpole_two_envs_trains(tmp_path):
     assert len(episodes) == 2 and not torch.equal(episodes[0]["obs"][0], episodes[1]["obs"][0])  # seeds 1, 2
 
 
+@pytest.mark.slow
 def test_pixel_observations_two_envs(tmp_path):
     """obs=rgb with 2 envs: one (2, 9, 64, 64) uint8 batch per planning call, row i the last frames of env i."""
     trainer = no_eval(make_trainer(tmp_path, "task=cartpole-balance", "obs=rgb", "num_envs=2", "steps=23",
@@ -257,6 +262,7 @@ def test_pixel_observations_two_envs(tmp_path):
         assert not torch.equal(obs[0], obs[1])
 
 
+@pytest.mark.slow
 def test_resume_with_two_envs(tmp_path):
     """num_envs=2: a crash after the checkpoint at agent step 30 (partial episodes dropped, counted as
     unstored_steps), resume, a stop requested during the vector step at agent step 70 (it completes with the

@@ -44,6 +44,7 @@ def video_run(tmp_path_factory):
     return work
 
 
+@pytest.mark.slow
 def test_training_with_save_video_writes_an_mp4_per_evaluation(video_run):
     videos = sorted((video_run / "videos").glob("*.mp4"))
     assert [v.name for v in videos] == ["eval_0.mp4"]
@@ -52,6 +53,7 @@ def test_training_with_save_video_writes_an_mp4_per_evaluation(video_run):
     assert frames[0].shape[:2] == (SMALL_FRAMES, SMALL_FRAMES)
 
 
+@pytest.mark.slow
 def test_training_video_goes_to_tensorboard(video_run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -63,6 +65,7 @@ def test_training_video_goes_to_tensorboard(video_run):
     assert (image.width, image.height) == (SMALL_FRAMES // 2, SMALL_FRAMES // 2)
 
 
+@pytest.mark.slow
 def test_offline_training_with_save_video_writes_an_mp4(dataset, tmp_path):  # noqa: F811
     trainer = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, steps=5, save_video="true")))
     trainer.env.env("cartpole-balance").unwrapped.render_size = SMALL_FRAMES
@@ -72,6 +75,7 @@ def test_offline_training_with_save_video_writes_an_mp4(dataset, tmp_path):  # n
     assert len(_mp4_frames(videos[0])) == 500
 
 
+@pytest.mark.slow
 def test_evaluate_prints_a_progress_line_per_episode(video_run, capsys):
     code = main(["evaluate", f"checkpoint={video_run / 'models' / 'final.pt'}", "eval_episodes=2",
                  "progress=true"])
@@ -84,6 +88,7 @@ def test_evaluate_prints_a_progress_line_per_episode(video_run, capsys):
     assert "success" not in lines[0]  # DMControl reports no success
 
 
+@pytest.mark.slow
 def test_dataset_loading_prints_progress(dataset, tmp_path, capsys):  # noqa: F811
     OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, progress="true")))
     err = capsys.readouterr().err
@@ -133,6 +138,7 @@ def test_eval_table_shows_success_only_where_the_domain_reports_it(has_success, 
     assert ("success" in header) == has_success and "reward" in header
 
 
+@pytest.mark.slow
 def test_trainer_tells_the_logger_whether_the_domain_reports_success(video_run, capsys):
     cfg = parse_overrides([*tiny_overrides(), "task=cartpole-balance", "steps=10", "eval_freq=1000",
                            f"work_dir={video_run / 'unused'}"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -37,8 +38,11 @@ class Batch:
     task: torch.Tensor | None = None
 
     def to(self, device: torch.device) -> Batch:
-        move = lambda x: None if x is None else x.to(device, non_blocking=True)
-        return Batch(move(self.obs), move(self.action), move(self.reward), move(self.terminated), move(self.task))
+        def move(x: torch.Tensor) -> torch.Tensor:
+            return x.to(device, non_blocking=True)
+
+        task = None if self.task is None else move(self.task)
+        return Batch(move(self.obs), move(self.action), move(self.reward), move(self.terminated), task)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -115,7 +119,7 @@ class TDMPC2:
             cfg, spec.obs_shape, spec.action_dim,
             action_dims=list(spec.action_dims) if spec.multitask else None, episodic=self.episodic,
         ).to(self.device)
-        self.model.set_fused_kernels(cfg.fused_kernels)
+        self.model.set_fused_kernels(bool(cfg.fused_kernels))  # resolved to a bool above
         self.model.eval()
         # Fused Adam (one kernel over all parameters) on CPU and CUDA; the optimizer steps run eager in every mode.
         self.optim = torch.optim.Adam(self.model.param_groups(cfg.lr, cfg.enc_lr_scale), lr=cfg.lr, fused=True)
@@ -149,7 +153,7 @@ class TDMPC2:
         if cfg.compile:
             if self.device.type == "cuda":
                 # CUDA graphs remove the launch overhead of the many small kernels.
-                opts: dict = dict(mode="reduce-overhead")
+                opts: dict[str, Any] = dict(mode="reduce-overhead")
             else:
                 # On the CPU the Python wrapper that launches the fused kernels costs about a third of a planning
                 # call (hundreds of small kernels); inductor's C++ wrapper removes it: model_size=1 planning
@@ -177,6 +181,49 @@ class TDMPC2:
         self._compile_pending = False
         note_once("compile", "compiling the planner and update, about 1-3 minutes the first time, cached afterwards "
                              "(compile=false skips it)")
+
+    def warm_up(self, n_envs: int, update: bool = True) -> None:
+        """Run every compiled graph once on dummy inputs of the run's shapes, so that compilation happens now and
+        not at the first planning call or update inside the loop: training planning for ``n_envs`` states,
+        evaluation planning for one, and (``update``) both losses forward and backward on a batch of
+        ``batch_size``. Compiling takes minutes on a slow or loaded CPU, and a graph being compiled cannot stop at
+        a safe point; before the loop a stop loses nothing (:meth:`tdmpc2.stop.StopRequest.nothing_to_save`).
+
+        Leaves no trace: weights, optimizer states, gradients, the running scale, the warm-start means and the
+        torch RNG state are as before (a resumed run continues exactly). Does nothing without compile, and on
+        CUDA, where CUDA graphs record on the first calls and the RNG restore is untested.
+        """
+        if not self.cfg.compile or self.device.type != "cpu":
+            return
+        cfg, spec = self.cfg, self.spec
+        rng = torch.get_rng_state()
+        prev_mean = self._prev_mean
+        obs_dtype = torch.uint8 if len(spec.obs_shape) == 3 else torch.float32
+        if cfg.mpc:
+            # The calls exactly as the trainer and evaluate() make them (a (N,) bool tensor; a Python bool), so the
+            # compiled graphs' guards match theirs.
+            task_n = torch.zeros(n_envs, dtype=torch.long) if spec.multitask else None
+            self.act(torch.zeros(n_envs, *spec.obs_shape, dtype=obs_dtype), t0=torch.ones(n_envs, dtype=torch.bool),
+                     task=task_n)
+            task_1 = torch.zeros(1, dtype=torch.long) if spec.multitask else None
+            for t0 in (True, False):
+                self.act(torch.zeros(1, *spec.obs_shape, dtype=obs_dtype), t0=t0, eval_mode=True, task=task_1)
+        if update:
+            H, B, A = cfg.horizon, cfg.batch_size, spec.action_dim
+            dev = self.device
+            zeros = lambda *shape: torch.zeros(*shape, device=dev)
+            task = torch.zeros(B, dtype=torch.long, device=dev) if spec.multitask else None
+            obs = torch.zeros(H + 1, B, *spec.obs_shape, dtype=obs_dtype, device=dev)
+            self.model.train()
+            loss, zs, _ = self._model_loss_fn(obs, zeros(H, B, A), zeros(H, B, 1), zeros(H, B, 1), task)
+            loss.backward()
+            pi_loss, _, _ = self._pi_loss_fn(zs.detach(), task, self.scale.value)
+            pi_loss.backward()
+            self.model.eval()
+            for p in self.model.parameters():
+                p.grad = None
+        self._prev_mean = prev_mean
+        torch.set_rng_state(rng)
 
     # -- acting ----------------------------------------------------------------------------------------------
     @property
@@ -378,7 +425,7 @@ class TDMPC2:
         return [k for k, bad in zip(NONFINITE_KEYS, flags, strict=True) if bad]
 
     # -- state -----------------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         return {
             "model": self.model.state_dict(),
             "optim": self.optim.state_dict(),
@@ -386,7 +433,7 @@ class TDMPC2:
             "scale": self.scale.state_dict(),
         }
 
-    def load_state_dict(self, state: dict, strict: bool = True) -> None:
+    def load_state_dict(self, state: dict[str, Any], strict: bool = True) -> None:
         self.model.load_state_dict(state["model"], strict=strict)
         if "optim" in state:
             self.optim.load_state_dict(state["optim"])

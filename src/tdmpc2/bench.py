@@ -17,9 +17,17 @@ from pathlib import Path
 import torch
 
 from .agent import TDMPC2
-from .config import parse_overrides
+from .config import Config, parse_overrides
 from .envs import make_env
 from .usage import BENCH_KEYS  # the extra keys' defaults, as `tdmpc2 bench --help` shows them
+
+
+def _int_default(key: str) -> int:
+    """The default of an integer ``tdmpc2 bench`` key."""
+    value = BENCH_KEYS[key].default
+    if not isinstance(value, int):
+        raise TypeError(f"bench key {key}: default {value!r} is not an integer")
+    return value
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -111,7 +119,7 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
     return result
 
 
-def _loop_rate(cfg, episode_length: int, loop_steps: int) -> dict:
+def _loop_rate(cfg: Config, episode_length: int, loop_steps: int) -> dict:
     """Agent steps/s of the real training loop (env steps, planning, buffer, one update per agent step), without
     evaluation: the median over the episodes that started after seeding, skipping the one that contains the burst of
     seed-phase updates. One episode of random actions seeds the buffer."""
@@ -148,7 +156,7 @@ def machine() -> dict:
 
 def main(args: list[str]) -> int:
     """``tdmpc2 bench [repeats=N] [loop_steps=N] key=value ...``: prints one JSON line of results."""
-    repeats, loop_steps = BENCH_KEYS["repeats"].default, BENCH_KEYS["loop_steps"].default
+    repeats, loop_steps = _int_default("repeats"), _int_default("loop_steps")
     rest: list[str] = []
     for a in args:
         if a.startswith("repeats="):

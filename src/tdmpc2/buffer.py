@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -69,12 +70,27 @@ class ReplayBuffer:
         n, t = data["obs"].shape[:2]
         if any(tuple(v.shape[:2]) != (n, t) for v in data.values()):
             raise ValueError("all dataset tensors need the same (episodes, steps) leading shape")
-        buf = cls(n * t, horizon, batch_size, sampling=sampling, seed=seed)
-        buf._data = {k: v.reshape(n * t, *v.shape[2:]) for k, v in data.items()}
-        buf._starts = np.arange(n, dtype=np.int64) * t
-        buf._lens = np.full(n, t, dtype=np.int64)
+        rows = {k: v.reshape(n * t, *v.shape[2:]) for k, v in data.items()}
+        return cls.from_storage(rows, np.arange(n, dtype=np.int64) * t, np.full(n, t, dtype=np.int64), horizon,
+                                batch_size, sampling=sampling, seed=seed)
+
+    @classmethod
+    def from_storage(
+        cls, data: dict[str, torch.Tensor], starts: np.ndarray, lens: np.ndarray, horizon: int, batch_size: int,
+        sampling: str = "trajectory", seed: int = 0,
+    ) -> ReplayBuffer:
+        """A full buffer over row storage ``data`` ((R, ...) tensors, e.g. memory-mapped dataset files, adopted
+        as they are) holding E episodes at rows ``starts[i]:starts[i] + lens[i]``."""
+        rows = int(next(iter(data.values())).shape[0])
+        if any(int(v.shape[0]) != rows for v in data.values()):
+            raise ValueError("all dataset tensors need the same number of rows")
+        buf = cls(rows, horizon, batch_size, sampling=sampling, seed=seed)
+        buf._data = dict(data)
+        buf._starts = np.asarray(starts, dtype=np.int64).copy()
+        buf._lens = np.asarray(lens, dtype=np.int64).copy()
+        n = len(buf._starts)
         buf._ids = np.arange(n, dtype=np.int64)
-        buf.num_episodes, buf.num_rows_added, buf._cursor = n, n * t, n * t
+        buf.num_episodes, buf.num_rows_added, buf._cursor = n, int(buf._lens.sum()), rows
         return buf
 
     def __len__(self) -> int:
@@ -115,7 +131,7 @@ class ReplayBuffer:
         self._maps = {}
         for k, (dtype, shape) in fields.items():
             path = self.store / f"{k}.bin"
-            mode = "r+" if reopen else "w+"
+            mode: Literal["r+", "w+"] = "r+" if reopen else "w+"
             self._maps[k] = np.memmap(path, dtype=np.dtype(dtype), mode=mode, shape=(self.capacity, *shape))
         meta_path.write_text(json.dumps(meta, indent=1) + "\n")
         tensors = {k: torch.from_numpy(m) for k, m in self._maps.items()}
@@ -136,6 +152,8 @@ class ReplayBuffer:
             raise ValueError("all episode tensors need the same number of rows")
         if self._data is None:
             self._allocate(episode)
+        data = self._data
+        assert data is not None  # allocated above
         if self._cursor + n > self.capacity:
             self._cursor = 0  # keep episodes contiguous: wrap before, not across, the end of storage
         lo, hi = self._cursor, self._cursor + n
@@ -143,7 +161,7 @@ class ReplayBuffer:
         keep = (self._starts + self._lens <= lo) | (self._starts >= hi)
         self._starts, self._lens, self._ids = self._starts[keep], self._lens[keep], self._ids[keep]
         for k, v in episode.items():
-            self._data[k][lo:hi] = v
+            data[k][lo:hi] = v
         if self._row_episode is not None:
             self._row_episode[lo:hi] = self.num_episodes + 1
         self._starts = np.append(self._starts, lo)
@@ -175,7 +193,8 @@ class ReplayBuffer:
         else:
             ep = valid[self.rng.integers(0, len(valid), size=self.batch_size)]
         start = self._starts[ep] + self.rng.integers(0, windows[ep])
-        return (start[None, :] + np.arange(self.horizon + 1)[:, None]).astype(np.int64)
+        idx: np.ndarray = (start[None, :] + np.arange(self.horizon + 1)[:, None]).astype(np.int64)
+        return idx
 
     def sample(self) -> Batch:
         """A time-major Batch: obs (H+1, B, ...), action/reward/terminated (H, B, ...), task (B,) or None."""
@@ -184,17 +203,18 @@ class ReplayBuffer:
         d = self._data
         obs = _float32(d["obs"][idx])
         act_idx = idx[1:]
-        task = d["task"][idx[0]] if "task" in d else None
+        # Datasets on disk keep task ids as int16 and terminated as uint8; batches have long ids and float flags.
+        task = d["task"][idx[0]].long() if "task" in d else None
         return Batch(
             obs=obs,
             action=_float32(d["action"][act_idx]),
             reward=_float32(d["reward"][act_idx]).unsqueeze(-1),
-            terminated=_float32(d["terminated"][act_idx]).unsqueeze(-1),
+            terminated=d["terminated"][act_idx].float().unsqueeze(-1),
             task=task,
         )
 
     # -- checkpointing ---------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         """The index (and RNG) of the buffer; with a store the rows stay in its files (flushed here) and
         ``data`` is None, else ``data`` holds a copy of the used rows."""
         used = int(self._starts.max() + self._lens[self._starts.argmax()]) if len(self._starts) else 0
@@ -217,7 +237,7 @@ class ReplayBuffer:
                               for k, v in self._data.items()}
         return state
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore from :meth:`state_dict`: rows copied from ``data`` (in-memory buffers, and checkpoints of
         earlier versions, which held the rows; into the store if this buffer has one), or the store's files
         mapped again when the state is a store's index."""
@@ -225,8 +245,10 @@ class ReplayBuffer:
         self.capacity = max(self.capacity, int(state["capacity"]))
         if state.get("data") is not None:
             self._allocate({k: v[:1] for k, v in state["data"].items()})
+            data = self._data
+            assert data is not None  # allocated above
             for k, v in state["data"].items():
-                self._data[k][: len(v)] = v
+                data[k][: len(v)] = v
         elif state.get("store") is not None:
             if self.store is None:
                 raise ValueError("the checkpoint's replay buffer is in a store folder (save_buffer=true): resume with "

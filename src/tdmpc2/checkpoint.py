@@ -22,10 +22,15 @@ import random
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from .agent import TDMPC2
+    from .buffer import ReplayBuffer
+    from .config import Config
 
 FORMAT = "tdmpc2"
 VERSION = 1
@@ -122,8 +127,9 @@ def checkpoint_exists(path: str | Path) -> bool:
     return Path(path).is_file() or previous_path(path).is_file()
 
 
-def load_latest(path: str | Path, required: tuple[str, ...] = ("agent", "trainer", "rng")) -> tuple[dict, Path,
-                                                                                                    list[str]]:
+def load_latest(
+    path: str | Path, required: tuple[str, ...] = ("agent", "trainer", "rng")
+) -> tuple[dict[str, Any], Path, list[str]]:
     """The newest readable resume checkpoint: ``path``, else :func:`previous_path` (a corrupt or truncated latest
     file, e.g. from a disk that filled up outside our atomic writes). Returns the checkpoint, the file it came
     from and warnings to log. Raises CheckpointError when neither can be used."""
@@ -148,7 +154,7 @@ def load_latest(path: str | Path, required: tuple[str, ...] = ("agent", "trainer
     raise CheckpointError("no usable checkpoint to resume from: " + "; ".join(errors or [f"{path} does not exist"]))
 
 
-def changed_settings(saved: dict, cfg, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
+def changed_settings(saved: dict[str, Any], cfg: Config, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
     """``key: old -> new`` for every non-architecture key that differs between a checkpoint's config and ``cfg``
     (architecture keys are refused by :func:`check_compatible`); e.g. a longer ``steps`` or another
     ``eval_freq`` on resume, which is allowed and logged."""
@@ -174,14 +180,14 @@ def atomic_write_text(text: str, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def rng_state() -> dict:
+def rng_state() -> dict[str, Any]:
     state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
 
 
-def set_rng_state(state: dict) -> None:
+def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
@@ -189,7 +195,9 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def make_checkpoint(agent, trainer_state: dict, buffer=None) -> dict:
+def make_checkpoint(
+    agent: TDMPC2, trainer_state: dict[str, Any], buffer: ReplayBuffer | None = None
+) -> dict[str, Any]:
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -202,7 +210,7 @@ def make_checkpoint(agent, trainer_state: dict, buffer=None) -> dict:
     }
 
 
-def load_file(path: str | Path) -> dict:
+def load_file(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint file (ours or an official one, converted) onto the CPU."""
     path = Path(path)
     if not path.is_file():
@@ -224,13 +232,32 @@ def load_file(path: str | Path) -> dict:
     return {"format": FORMAT, "version": VERSION, "agent": {"model": convert_official(ckpt)}, "official": True}
 
 
-def check_compatible(ckpt: dict, cfg, model: torch.nn.Module) -> None:
+def _set_problem(saved: object, current: str) -> str | None:
+    """The ``task`` difference between a checkpoint and the configuration; for two task sets, which tasks differ
+    (None: the same task list, named two ways, e.g. set:<file> and its list)."""
+    from . import tasks as T
+
+    if isinstance(saved, str) and T.is_task_set(saved) and T.is_task_set(current):
+        try:
+            old, new = T.set_tasks(saved), T.set_tasks(current)
+        except T.TaskSetError as e:
+            return f"task: checkpoint {T.set_label(saved)}, current {T.set_label(current)} ({e})"
+        if old == new:
+            return None
+        return f"task: another task set: {T.describe_set_difference(old, new, new_label='the current set')}"
+    return f"task: checkpoint {saved!r}, current {current!r}"
+
+
+def check_compatible(ckpt: dict[str, Any], cfg: Config, model: torch.nn.Module) -> None:
     """Raise CheckpointError listing config and tensor-shape differences between a checkpoint and a model."""
     problems = []
     saved_cfg = ckpt.get("config") or {}
     for key in ARCH_KEYS:
         if key in saved_cfg and saved_cfg[key] != getattr(cfg, key):
-            problems.append(f"{key}: checkpoint {saved_cfg[key]!r}, current {getattr(cfg, key)!r}")
+            problem = (_set_problem(saved_cfg[key], cfg.task) if key == "task" else
+                       f"{key}: checkpoint {saved_cfg[key]!r}, current {getattr(cfg, key)!r}")
+            if problem is not None:
+                problems.append(problem)
     state = ckpt["agent"]["model"]
     own = model.state_dict()
     missing = sorted(set(own) - set(state))

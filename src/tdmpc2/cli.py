@@ -4,7 +4,9 @@ Commands:
     train      online training (``tdmpc2 train task=dog-run steps=7000000 model_size=5 seed=1``)
     evaluate   evaluate a checkpoint (``tdmpc2 evaluate checkpoint=logs/.../models/final.pt``)
     describe   architecture and parameter counts (``tdmpc2 describe task=mt80 model_size=5``)
+    embeddings t-SNE plot of a multitask model's task embeddings (``tdmpc2 embeddings checkpoint=PATH``)
     bench      speed benchmark of planning and updates (``tdmpc2 bench task=cartpole-swingup model_size=1``)
+    dataset    check, convert and export multitask datasets (``tdmpc2 dataset info PATH``)
     tasks      list the task names
 """
 
@@ -26,11 +28,25 @@ def _describe(cfg: Config) -> str:
     from .envs import EnvSpec
     from .world_model import WorldModel
 
+    per_task: list[str] = []
+    episodic = bool(cfg.episodic)
     if cfg.multitask:
-        facts = T.task_set_facts(cfg.task)
-        obs_shape, action_dim = (facts["obs_dim"],), facts["action_dim"]
-        action_dims = facts["action_dims"]
-        where = f"{len(facts['tasks'])} tasks, padded obs {obs_shape[0]}, padded action {action_dim}"
+        from .config import discount_for
+        from .envs.multitask import set_facts
+
+        # static for DMControl / Meta-World tasks; other tasks of a set of your own are built to read their dims
+        facts = set_facts(cfg.task, cfg)
+        obs_shape: tuple[int, ...] = (facts.obs_dim,)
+        action_dim = facts.action_dim
+        action_dims = list(facts.action_dims)
+        where = f"{len(facts.tasks)} tasks, padded obs {obs_shape[0]}, padded action {action_dim}"
+        if cfg.episodic is None:  # as training has it: a termination head when a task of the set can terminate
+            episodic = any(facts.can_terminate)
+        per_task = ["", "tasks (id: name, obs dim, action dim = its action mask, episode length, discount):"]
+        for i, name in enumerate(facts.tasks):
+            L = facts.episode_lengths[i]
+            per_task.append(f"  {i:>3}: {name:<28} obs {facts.obs_dims[i]:>4}  action {facts.action_dims[i]:>3}  "
+                            f"episode {L:>5}  discount {discount_for(cfg, L):.4f}")
     else:
         try:
             if cfg.obs == "rgb":
@@ -47,13 +63,13 @@ def _describe(cfg: Config) -> str:
         where = f"obs {obs_shape}, action {action_dim}"
     spec = EnvSpec(task=cfg.task, domain="", obs_shape=tuple(obs_shape), action_dim=action_dim, episode_length=1)
     with torch.device("meta"):  # no memory is allocated, so even the 317M model describes instantly
-        model = WorldModel(cfg, spec.obs_shape, action_dim, action_dims=action_dims,
-                           episodic=bool(cfg.episodic))
-    lines = [f"TD-MPC2 world model for {cfg.task} ({where}); model_size={cfg.model_size or 5}, "
+        model = WorldModel(cfg, spec.obs_shape, action_dim, action_dims=action_dims, episodic=episodic)
+    title = T.set_label(cfg.task) if cfg.multitask else cfg.task
+    lines = [f"TD-MPC2 world model for {title} ({where}); model_size={cfg.model_size or 5}, "
              f"task_dim={model.task_dim}", "", repr(model), "", "learnable parameters:"]
     for name, n in model.component_sizes().items():
         lines.append(f"  {name:<12} {n:>14,}")
-    return "\n".join(lines)
+    return "\n".join(lines + per_task)
 
 
 def _evaluate(args: list[str]) -> int:
@@ -88,7 +104,8 @@ def _evaluate(args: list[str]) -> int:
     if cfg.multitask:
         return _evaluate_set(agent, env, cfg)
     if cfg.eval_tasks is not None:
-        raise ConfigError(f"eval_tasks= selects tasks of a task set (mt30, mt80); task={cfg.task} is a single task")
+        raise ConfigError(f"eval_tasks= selects tasks of a task set (mt30, mt80, set:...); task={cfg.task} is a "
+                          "single task")
     video: list | None = [] if cfg.save_video else None
     # progress as given on this command line (default on), not as the checkpoint's training run had it
     progress = _episode_progress(cfg.replace(progress=cli.progress), spec.has_success)
@@ -133,6 +150,7 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
     reward / 10 on the others); the results also go to ``<run_dir>/eval.json``."""
     import json
 
+    from . import tasks as T
     from .evaluation import evaluate, evaluate_tasks
     from .logger import CountProgress
     from .offline import eval_task_ids
@@ -154,7 +172,17 @@ def _evaluate_set(agent, env, cfg: Config) -> int:
         out = evaluate_tasks(agent, env, cfg.eval_episodes, tasks=ids, seed=cfg.seed, on_task=report, stop=stop)
     if out["stopped"]:
         print(f"stopped ({stop.reason}): the results cover fewer episodes or tasks than asked")
-    print(f"{cfg.task}: normalized score {out['normalized_score']:.2f} over {len(out['tasks'])} tasks")
+    n, scored = len(out["tasks"]), len(out["scored_tasks"])
+    mean = out["mean"]
+    print(f"{T.set_label(cfg.task)}: mean over {n} tasks: reward {mean['episode_reward']:.1f}, success "
+          f"{mean['episode_success']:.2f}")
+    if scored == n:
+        print(f"{T.set_label(cfg.task)}: normalized score {out['normalized_score']:.2f} over {n} tasks")
+    elif scored:
+        print(f"{T.set_label(cfg.task)}: normalized score {out['normalized_score']:.2f} over the {scored} of {n} "
+              "tasks where it is defined (DMControl and Meta-World)")
+    else:
+        print(f"{T.set_label(cfg.task)}: no normalized score (defined for DMControl and Meta-World tasks only)")
     if cfg.save_video:
         from .video import save_video
 
@@ -211,6 +239,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .bench import main as bench_main
 
             return bench_main(args)
+        if command == "dataset":
+            from .datasets import main as dataset_main
+
+            return dataset_main(args)
+        if command == "embeddings":
+            from .embeddings import main as embeddings_main
+
+            return embeddings_main(args)
         if command == "tasks":
             from .envs.registry import DOMAINS
 
@@ -219,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 extra = f" (pip install 'tdmpc2[{d.extra}]')" if d.extra else ""
                 pattern = f" + {d.prefix}<name>" if d.prefix else ""
                 print(f"{d.name}{extra}: {names}{pattern}")
-            print("multitask sets: mt30, mt80")
+            print("multitask sets: mt30, mt80, or your own: set:<task>,<task>,... or set:<file> (one task per line)")
             return 0
         print(f"unknown command {command!r}.{_closest(command, list(usage.COMMANDS))}\n\n{usage.main_help()}",
               file=sys.stderr)

@@ -19,6 +19,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from . import tasks as T
+
 __all__ = [
     "MODEL_SIZES",
     "Config",
@@ -51,7 +53,7 @@ MODEL_SIZES: dict[int, dict[str, int]] = {
 # task set here, so setting them is an error with an explanation rather than a silent override.
 DERIVED_KEYS: dict[str, str] = {
     "task_title": "derived from task",
-    "multitask": "derived from task (mt30/mt80 are multitask)",
+    "multitask": "derived from task (mt30, mt80 and set:... are multitask)",
     "tasks": "derived from task",
     "obs_shape": "read from the environment",
     "action_dim": "read from the environment",
@@ -109,7 +111,7 @@ class Config:
     eval_tasks: str | None = None
     # ours: finetune a multitask model (checkpoint path, ours or official) online on this single task (paper §4
     # "Few-shot learning"); finetune_task: the set's task whose embedding initialises the new task's (None: random);
-    # finetune_set: the set the model was trained on (mt30/mt80), read from the checkpoint when not given.
+    # finetune_set: the set the model was trained on (mt30/mt80/set:...), read from the checkpoint when not given.
     finetune: str | None = None
     finetune_task: str | None = None
     finetune_set: str | None = None
@@ -196,7 +198,8 @@ class Config:
     # derived values -------------------------------------------------------------------------------------------
     @property
     def multitask(self) -> bool:
-        return self.task in TASK_SETS_NAMES
+        """mt30, mt80 or a task set of your own (``task=set:a,b,...`` / ``set:<file>``)."""
+        return T.is_task_set(self.task)
 
     @property
     def bin_size(self) -> float:
@@ -209,7 +212,8 @@ class Config:
     @property
     def effective_task_dim(self) -> int:
         """Task embedding size: 0 single-task; reference rule for multitask (spec §1.3), with the source set's rule
-        when finetuning a multitask model."""
+        when finetuning a multitask model. The rule, 96 for mt80 or model sizes 1/317 and 64 otherwise, applies to a
+        set of your own (``set:...``) as written: it is not mt80, so 96 at sizes 1 and 317, else 64."""
         task_set = self.task if self.multitask else self.finetune_set
         if task_set is None:
             return 0
@@ -221,7 +225,8 @@ class Config:
     def run_dir(self) -> Path:
         if self.work_dir is not None:
             return Path(self.work_dir)
-        return Path("logs") / self.task / str(self.seed) / self.exp_name
+        task = T.set_slug(self.task) if T.is_custom_set(self.task) else self.task  # no ':' or ',' in folder names
+        return Path("logs") / task / str(self.seed) / self.exp_name
 
     @property
     def steps_per_checkpoint(self) -> int:
@@ -241,7 +246,6 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "dtype": ("auto", "float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
-    "finetune_set": (None, *TASK_SETS_NAMES),
     "entropy": ("reference", "squashed", "paper"),
     "nonfinite": ("error", "skip_episode"),
 }
@@ -280,8 +284,9 @@ HELP_GROUPS = ("task and environment", "model", "planning", "optimization", "eva
 _ENV, _MODEL, _PLAN, _OPT, _EVAL, _FAST, _MT, _RUN = HELP_GROUPS
 KEY_HELP: dict[str, tuple[str, ...]] = {
     # task and environment
-    "task": (_ENV, "task name (`tdmpc2 tasks`), mt30/mt80 (multitask), gym/<id>, dmc/<domain>-<task> or "
-                   "module:factory"),
+    "task": (_ENV, "task name (`tdmpc2 tasks`), mt30/mt80 (multitask), a task set of your own set:<task>,<task>,... "
+                   "or set:<file> (one task per line, # comments; ids = positions), gym/<id>, "
+                   "dmc/<domain>-<task> or module:factory"),
     "obs": (_ENV, "observations: state vector, or rgb (3 stacked 64x64 frames; DMControl only)"),
     "render": (_ENV, "DMControl frames: reference = dm_control's rendering (MSAA, shadows, reflections); "
                      "fast = without them (~5-6x cheaper on a CPU renderer, other images)"),
@@ -298,7 +303,7 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
     "mlp_dim": (_MODEL, "hidden width of dynamics, reward, termination, policy and Q networks"),
     "latent_dim": (_MODEL, "latent state size"),
     "task_dim": (_MODEL, "multitask: task embedding size (the reference rule applies: 96 for mt80 and sizes 1/317, "
-                         "else 64)"),
+                         "else 64; a set:... is not mt80: 96 at sizes 1/317, else 64)"),
     "num_q": (_MODEL, "Q-functions in the ensemble, at least 2 (targets use the minimum of two random ones)"),
     "dropout": (_MODEL, "dropout in the Q-functions' first layer"),
     "simnorm_dim": (_MODEL, "SimNorm group size of the latent state"),
@@ -367,12 +372,14 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
     "fused_kernels": (_FAST, "our C++ LayerNorm+Mish/SimNorm kernels on the CPU (built once, ~10 s)",
                       "auto: on with compile on an AVX-512/AVX2 CPU"),
     # multitask
-    "data_dir": (_MT, "task sets: folder of the dataset's *.pt chunks (offline training)"),
+    "data_dir": (_MT, "task sets: folder of the dataset's *.pt chunks, or of a dataset made by `tdmpc2 dataset "
+                      "convert/export` (memory-mapped) (offline training)"),
     "eval_tasks": (_MT, "task sets: comma-separated names or ids of the tasks to evaluate", "none: all"),
     "finetune": (_MT, "finetune this multitask checkpoint online on task"),
     "finetune_task": (_MT, "finetune: the set's task whose embedding initialises the new task's",
                       "none: random"),
-    "finetune_set": (_MT, "finetune: the set the model was trained on", "none: read from the checkpoint"),
+    "finetune_set": (_MT, "finetune: the set the model was trained on (mt30, mt80 or set:...)",
+                     "none: read from the checkpoint"),
     # run control
     "seed": (_RUN, "random seed (environments, networks, sampling)"),
     "resume": (_RUN, "continue from <run dir>/models/checkpoint.pt"),
@@ -488,7 +495,10 @@ def validate(cfg: Config) -> Config:
             f"must equal that (got latent_dim={cfg.latent_dim})"
         )
     if cfg.obs == "rgb" and cfg.multitask:
-        raise ConfigError("obs=rgb is not supported for multitask task sets (mt30/mt80): they are state-based")
+        raise ConfigError("obs=rgb is not supported for multitask task sets (mt30/mt80/set:...): they are state-based")
+    if cfg.finetune_set is not None and not T.is_task_set(cfg.finetune_set):
+        raise ConfigError(f"finetune_set={cfg.finetune_set!r} is not allowed; choose mt30, mt80, "
+                          "set:<task>,<task>,... or set:<file>")
     dev = cfg.device
     if not (dev in ("auto", "cpu", "cuda", "mps") or re.fullmatch(r"cuda:\d+", dev)):
         raise ConfigError(f"device={dev!r} is not allowed; choose auto, cpu, cuda or cuda:N")
@@ -519,6 +529,14 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
         if key not in known:
             raise ConfigError(f"unknown key {key!r}.{_closest(key, list(known))}")
         values[key] = value
+    for key in ("task", "finetune_set"):
+        if isinstance(values.get(key), str) and T.is_custom_set(values[key]):
+            # A set of your own is recorded as its task list (a set:<file> is read now), so the run, its config.json
+            # and checkpoints do not depend on the file later; unknown names fail here with the closest ones.
+            try:
+                values[key] = T.canonical_set_name(values[key])
+            except T.TaskSetError as e:
+                raise ConfigError(f"{key}={values[key]}: {e}") from None
     base = base or Config()
     size = values.get("model_size")  # a preset applies when model_size is given, not from an earlier base config
     if size is not None and size in MODEL_SIZES:
@@ -527,7 +545,7 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
             preset["latent_dim"] = 512
         preset.update({k: v for k, v in values.items() if k in preset})
         values = {**values, **preset}
-    if values.get("task", base.task) in TASK_SETS_NAMES and "batch_size" not in values \
+    if T.is_task_set(values.get("task", base.task)) and "batch_size" not in values \
             and base.batch_size == Config.batch_size:
         # Paper §4: the multitask models use a 4x larger batch (1024); the reference code keeps 256 unless
         # batch_size=1024 is given (as its README's multitask command does). We follow the paper.

@@ -10,6 +10,7 @@ Both official formats are handled:
 from __future__ import annotations
 
 import re
+from typing import Any
 
 import torch
 
@@ -25,11 +26,11 @@ _MODULES = {
 _FLAT_NAMES = ("weight", "bias", "ln.weight", "ln.bias")
 
 
-def is_official(state: dict) -> bool:
+def is_official(state: dict[Any, Any]) -> bool:
     return any(isinstance(k, str) and k.startswith(("_encoder.", "_Qs.")) for k in state)
 
 
-def convert_official(ckpt: dict) -> dict[str, torch.Tensor]:
+def convert_official(ckpt: object) -> dict[str, torch.Tensor]:
     """Map an official checkpoint (``{"model": state_dict}`` or a bare state dict) to our state-dict keys."""
     state = ckpt.get("model", ckpt) if isinstance(ckpt, dict) else None
     if not isinstance(state, dict) or not is_official(state):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import tasks as T
 from .agent import TDMPC2
 from .runs import to_tensor
 from .stop import StopRequest
@@ -15,12 +16,15 @@ from .stop import StopRequest
 
 def evaluate(
     agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None,
-    stop: StopRequest | None = None, on_episode=None,
+    stop: StopRequest | None = None, on_episode=None, abandon: bool = False,
 ) -> dict:
     """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
     ``episodes``, the number run. If ``video`` is a list, the frames of the first episode are appended to it.
     ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
-    it). ``stop``: when it is set, no further episode starts (the result then has fewer than ``episodes``).
+    it). ``stop``: once set, no further episode starts (the result then has fewer than ``episodes``); with
+    ``abandon``, the episode in progress is dropped at its next agent step as well (training runs, which redo the
+    whole evaluation on resume: an evaluation episode is 500-1000 planning calls, minutes on a slow CPU and longer
+    than a scheduler's grace period after SIGTERM).
     ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
     progress output."""
     rewards, successes, lengths = [], [], []
@@ -32,6 +36,8 @@ def evaluate(
         obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
         done, ep_reward, t = False, 0.0, 0
         while not done:
+            if abandon and stop:
+                break
             if video is not None and i == 0:
                 video.append(env.unwrapped.render())
             action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True, task=task_t)[0]
@@ -39,6 +45,8 @@ def evaluate(
             ep_reward += float(reward)
             t += 1
             done = terminated or truncated
+        if not done:
+            break  # stopped mid-episode: a partial return is no evaluation result
         rewards.append(ep_reward)
         successes.append(float(info.get("success", 0.0)))
         lengths.append(t)
@@ -53,10 +61,19 @@ def evaluate(
     }
 
 
+def has_normalized_score(task: str) -> bool:
+    """Whether the paper's normalized score is defined for a task: Meta-World (success) and DMControl (returns in
+    [0, 1000]) tasks. Returns of other domains in a set of your own (gym/<id>, MyoSuite, ...) have no common scale."""
+    return task.startswith(("mw-", "dmc/")) or task in T.DMC_TASKS
+
+
 def normalized_score(task: str, result: dict) -> float:
-    """The reference's per-task score of a multitask evaluation: success x 100 for Meta-World, reward / 10 for the
-    others (DMControl returns are in [0, 1000]); the set's normalized score is the mean over its tasks."""
-    return 100.0 * result["episode_success"] if task.startswith("mw-") else result["episode_reward"] / 10.0
+    """The reference's per-task score of a multitask evaluation: success x 100 for Meta-World, reward / 10 for
+    DMControl (returns in [0, 1000]); NaN where it is not defined (:func:`has_normalized_score`). The set's
+    normalized score is the mean over its tasks that have one."""
+    if task.startswith("mw-"):
+        return 100.0 * result["episode_success"]
+    return result["episode_reward"] / 10.0 if has_normalized_score(task) else float("nan")
 
 
 def evaluate_tasks(
@@ -70,9 +87,11 @@ def evaluate_tasks(
     30 x 500 + 50 x 100), episode ``e`` of every task reset with seed ``seed + e`` as in :func:`evaluate`. With
     ``batched=False`` the tasks are evaluated one after another by :func:`evaluate`.
 
-    Returns ``{"tasks": {name: result}, "normalized_score": mean score, "stopped": bool}``; ``on_task(name,
-    result)`` is called as tasks finish (for progress output). ``stop``: once set, no further episode (round)
-    starts; ``stopped`` says whether the evaluation was cut short (its results then cover fewer episodes or tasks).
+    Returns ``{"tasks": {name: result}, "normalized_score": mean score, "scored_tasks": the tasks it is the mean
+    over (those with a defined score; NaN when none), "mean": the mean over tasks of reward and success, "stopped":
+    bool}``; ``on_task(name, result)`` is called as tasks finish (for progress output). ``stop``: once set, no
+    further episode (round) starts; ``stopped`` says whether the evaluation was cut short (its results then cover
+    fewer episodes or tasks).
     ``video``: if a list, the frames of the first episode of the first task of ``tasks`` are appended to it.
     """
     ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
@@ -100,8 +119,11 @@ def evaluate_tasks(
                     on_task(env.tasks[i], per_task[i])
         results = {env.tasks[i]: results[env.tasks[i]] for i in ids if env.tasks[i] in results}  # in the order asked
     stopped = len(results) < len(ids) or any(r["episodes"] < episodes for r in results.values())
-    score = float(np.mean([normalized_score(n, r) for n, r in results.items()])) if results else float("nan")
-    return {"tasks": results, "normalized_score": score, "stopped": stopped}
+    scored = [n for n in results if has_normalized_score(n)]
+    score = float(np.mean([normalized_score(n, results[n]) for n in scored])) if scored else float("nan")
+    mean = {k: float(np.mean([r[k] for r in results.values()])) if results else float("nan")
+            for k in ("episode_reward", "episode_success")}
+    return {"tasks": results, "normalized_score": score, "scored_tasks": scored, "mean": mean, "stopped": stopped}
 
 
 def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None,
@@ -145,4 +167,4 @@ def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, se
                 "episodes": len(v["r"])} for i, v in stats.items()}
 
 
-__all__ = ["evaluate", "evaluate_tasks", "normalized_score"]
+__all__ = ["evaluate", "evaluate_tasks", "has_normalized_score", "normalized_score"]

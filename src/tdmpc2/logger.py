@@ -9,9 +9,12 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .checkpoint import atomic_write_text
+
+if TYPE_CHECKING:
+    from .config import Config
 
 EVAL_FIELDS = ["step", "agent_step", "episode", "episode_reward", "episode_success", "episode_length",
                "elapsed_time", "steps_per_second"]
@@ -108,8 +111,8 @@ class Logger:
     """Writes ``eval.csv`` (``step`` = environment frames, as in the published results), ``train.csv`` (every
     loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B."""
 
-    def __init__(self, cfg, run_dir: Path, total_steps: int, action_repeat: int, resume_step: int | None = None,
-                 unit: str = "agent steps", has_success: bool = True):
+    def __init__(self, cfg: Config, run_dir: Path, total_steps: int, action_repeat: int,
+                 resume_step: int | None = None, unit: str = "agent steps", has_success: bool = True) -> None:
         self.cfg = cfg
         # Whether the domain reports success (Meta-World, MyoSuite, ManiSkill): only then does the console table
         # have a success column (eval.csv keeps its columns either way).
@@ -193,13 +196,14 @@ class Logger:
         if self._tb is not None and frames:
             import imageio.v2 as imageio
             import numpy as np
+            import numpy.typing as npt
             from tensorboard.compat.proto.summary_pb2 import Summary
 
             stride = max(1, -(-len(frames) // 250))
-            small = [np.ascontiguousarray(np.asarray(f)[::2, ::2, :3]) for f in frames[::stride]]
+            small: list[npt.ArrayLike] = [np.ascontiguousarray(np.asarray(f)[::2, ::2, :3]) for f in frames[::stride]]
+            h, w = np.shape(small[0])[:2]
             buf = io.BytesIO()
             imageio.mimsave(buf, small, format="GIF", duration=1000 * stride / fps, loop=0)
-            h, w = small[0].shape[:2]
             image = Summary.Image(height=h, width=w, colorspace=3, encoded_image_string=buf.getvalue())
             self._tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
         if self._wandb is not None:

@@ -81,11 +81,11 @@ class NormedLinear(nn.Linear):
             # The Linear's bias is added inside the kernel: a plain matmul, no separate bias pass.
             h = F.linear(x, self.weight)
             args = (h.reshape(1, -1, h.shape[-1]), self.ln.weight.view(1, -1), self.ln.bias.view(1, -1))
-            if mish_act:
+            if isinstance(self.act, SimNorm):
+                y = kernels.ln_simnorm(*args, self.act.dim, x_bias=self.bias.view(1, -1))
+            else:
                 p = self.dropout.p if self.dropout is not None and self.training else 0.0
                 y = kernels.ln_mish(*args, dropout=p, x_bias=self.bias.view(1, -1))
-            else:
-                y = kernels.ln_simnorm(*args, self.act.dim, x_bias=self.bias.view(1, -1))
             return y.view(h.shape)
         x = super().forward(x)
         if self.dropout is not None:
@@ -93,7 +93,9 @@ class NormedLinear(nn.Linear):
         return self.act(self.ln(x))
 
 
-def mlp(in_dim: int, hidden: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0):
+def mlp(
+    in_dim: int, hidden: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0
+) -> nn.Sequential:
     """Sequence of NormedLinear layers; the last layer is NormedLinear with ``act`` if given, else a plain Linear.
     Dropout only after the first layer (spec §2.1)."""
     dims = [in_dim, *hidden]
@@ -126,6 +128,16 @@ def select_members(p: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
     return p.index_select(0, members)
 
 
+class EnsembleLayerNormParams(nn.Module):
+    """The per-member LayerNorm affine of an :class:`EnsembleLinear`: weight and bias (num, out), named as the
+    reference's (``<layer>.ln.weight``, ``<layer>.ln.bias``)."""
+
+    def __init__(self, num: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num, out_features))
+        self.bias = nn.Parameter(torch.zeros(num, out_features))
+
+
 class EnsembleLinear(nn.Module):
     """``num`` independent linear layers evaluated as one batched matmul, with optional per-member LayerNorm,
     dropout (independent masks per member) and activation.
@@ -138,11 +150,7 @@ class EnsembleLinear(nn.Module):
         self.num, self.in_features, self.out_features = num, in_features, out_features
         self.weight = nn.Parameter(torch.empty(num, out_features, in_features))
         self.bias = nn.Parameter(torch.empty(num, out_features))
-        self.ln: nn.Module | None = None
-        if normed:
-            self.ln = nn.Module()
-            self.ln.weight = nn.Parameter(torch.ones(num, out_features))
-            self.ln.bias = nn.Parameter(torch.zeros(num, out_features))
+        self.ln = EnsembleLayerNormParams(num, out_features) if normed else None
         self.dropout = dropout
         self.fused = False  # LayerNorm + Mish by the fused kernel (see NormedLinear)
         self.reset_parameters()
@@ -159,19 +167,21 @@ class EnsembleLinear(nn.Module):
     ) -> torch.Tensor:
         """x: (N, in) when ``shared_input`` (same input for every member), else (M, N, in). Returns (M, N, out)
         where M = num, or len(members) when only the ensemble members ``members`` are evaluated."""
-        w, b = self.weight, self.bias
-        g, beta = (self.ln.weight, self.ln.bias) if self.ln is not None else (None, None)
+        w: torch.Tensor = self.weight
+        b: torch.Tensor = self.bias
+        # LayerNorm affine (g, beta), or None for the plain output layer.
+        ln: tuple[torch.Tensor, torch.Tensor] | None = (self.ln.weight, self.ln.bias) if self.ln is not None else None
         if members is not None:
             w, b = select_members(w, members), select_members(b, members)
-            if g is not None:
-                g, beta = select_members(g, members), select_members(beta, members)
+            if ln is not None:
+                ln = select_members(ln[0], members), select_members(ln[1], members)
         if detach:
             w, b = w.detach(), b.detach()
-            if g is not None:
-                g, beta = g.detach(), beta.detach()
+            if ln is not None:
+                ln = ln[0].detach(), ln[1].detach()
         num = w.shape[0]
         # With the fused kernel the bias is added inside it (plain matmuls here).
-        in_kernel = g is not None and use_fused_kernel(x, self.fused)
+        in_kernel = ln is not None and use_fused_kernel(x, self.fused)
         if shared_input:
             # One (N, in) @ (in, num*out) matmul instead of num small ones.
             y = F.linear(x, w.reshape(-1, self.in_features), None if in_kernel else b.reshape(-1))
@@ -180,8 +190,9 @@ class EnsembleLinear(nn.Module):
             y = torch.bmm(x, w.transpose(1, 2))
         else:
             y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
-        if g is None:
+        if ln is None:
             return y
+        g, beta = ln
         if in_kernel:
             return kernels.ln_mish(y, g, beta, dropout=self.dropout if self.training else 0.0, x_bias=b)
         if self.dropout > 0:

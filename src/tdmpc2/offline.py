@@ -24,6 +24,7 @@ from . import tasks as T
 from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError
+from .datasets import describe_source
 from .envs import MissingExtraError, make_env
 from .evaluation import evaluate_tasks, normalized_score
 from .logger import CountProgress, CSVLog, Logger
@@ -38,15 +39,30 @@ CHECKPOINT_NAME = "checkpoint.pt"
 
 
 def download_hint(name: str, data_dir: str | Path) -> str:
+    """Where the dataset of a set comes from: the released chunks of mt30/mt80; for a set of your own (``set:...``,
+    no released dataset) the format its chunks need."""
+    if name not in NUM_CHUNKS:
+        tasks = T.set_tasks(name)
+        return (f"{T.set_label(name)} is a task set of your own, without a released dataset: put *.pt chunks in the "
+                f"released format into {data_dir}, with task ids = positions in the set (0 = {tasks[0]}), obs "
+                "zero-padded to the set's largest and actions to its largest action dim")
     n = NUM_CHUNKS[name]
     url = DATASET_URL.format(name=name, i="{0.." + str(n - 1) + "}")
     return f"download the {n} chunks into {data_dir}, e.g.: mkdir -p {data_dir} && cd {data_dir} && wget {url}"
 
 
-def load_chunk(path: str | Path) -> dict[str, torch.Tensor]:
-    """One dataset file as a dict of (N, T, ...) tensors (keys obs, action, reward, task[, terminated])."""
+def load_chunk(path: str | Path, mmap: bool = True) -> dict[str, torch.Tensor]:
+    """One dataset file as a dict of (N, T, ...) tensors (keys obs, action, reward, task[, terminated]).
+
+    ``mmap``: map the file's tensors instead of reading them (files of the zip format of torch >= 1.6; older
+    ones are read), so that they take page cache, not process memory, until copied."""
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+        except RuntimeError as e:
+            if not mmap or "zip" not in str(e).lower():
+                raise
+            obj = torch.load(path, map_location="cpu", weights_only=False)
     except ModuleNotFoundError as e:
         if "tensordict" in str(e):
             raise MissingExtraError(f"{path} is a TensorDict (the released dataset format), which needs the package "
@@ -67,14 +83,21 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
     """All ``*.pt`` chunks of ``cfg.data_dir`` (sorted by name) in one replay buffer of (obs, action, reward,
     terminated, task) rows; each dataset row becomes one stored episode.
 
-    Checks every chunk against the task set (row length, padded obs/action dims, task ids) and says what differs.
+    Checks every chunk against the task set (row length, padded obs/action dims, task ids, then the values as
+    ``tdmpc2 dataset info`` does) and says what differs. A ``data_dir`` in the episode-store layout of
+    ``tdmpc2 dataset convert/export`` is memory-mapped instead (:func:`tdmpc2.datasets.load_buffer`).
     ``max_rows``: stop after this many dataset rows (a quick look at a large set).
     """
+    from . import datasets as D
+
     name = cfg.task
     data_dir = Path(cfg.data_dir)
+    if D.is_dataset(data_dir):  # the episode-store layout of `tdmpc2 dataset convert/export`: memory-mapped
+        return D.load_buffer(cfg, spec, max_rows=max_rows)
     files = sorted(glob.glob(str(data_dir / "*.pt")))
     if not files:
         raise ConfigError(f"data_dir={data_dir} has no *.pt dataset chunks; {download_hint(name, data_dir)}")
+    facts = D.facts_from_spec(name, spec)
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in KEYS}
     rows = 0
     T = None
@@ -104,6 +127,10 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
             n = max_rows - rows
             chunk = {k: v[:n] for k, v in chunk.items()}
             task = task[:n]
+        # The values, as `tdmpc2 dataset info` checks them: finite, zero padding, one task per row.
+        check = D.DatasetCheck(facts)
+        D.check_chunk(f, chunk, facts, check)
+        check.raise_if_bad(f)
         # Floating data keeps its stored precision (the buffer returns float32 batches): float16 chunks of mt80
         # stay half the size of a float32 copy in memory.
         parts["obs"].append(_floating(chunk["obs"]))
@@ -151,9 +178,9 @@ class OfflineTrainer:
 
     def __init__(self, cfg: Config, max_rows: int | None = None, stop: StopRequest | None = None) -> None:
         if not cfg.multitask:
-            raise ConfigError(f"offline training is for the task sets mt30 and mt80, not task={cfg.task}")
+            raise ConfigError(f"offline training is for task sets (mt30, mt80, set:...), not task={cfg.task}")
         if cfg.data_dir is None:
-            raise ConfigError(f"task={cfg.task} trains offline from its dataset: give data_dir=PATH "
+            raise ConfigError(f"task={T.set_label(cfg.task)} trains offline from its dataset: give data_dir=PATH "
                               f"({download_hint(cfg.task, 'PATH')})")
         self.cfg = cfg = resolve_fast_path(cfg)
         self.stop = stop if stop is not None else StopRequest()
@@ -184,7 +211,7 @@ class OfflineTrainer:
                 # killed run), which are produced again.
                 self.csv[name].truncate_after(self.step if resumed else None)
         self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
-                         f"transitions; batch_size={cfg.batch_size}"
+                         f"transitions, {describe_source(cfg.data_dir)}; batch_size={cfg.batch_size}"
                          + (f"; resumed at update {self.step:,}" if resumed else ""))
         for note in notes:
             self.logger.info(note)

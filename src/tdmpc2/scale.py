@@ -13,6 +13,10 @@ class RunningScale(nn.Module):
     resumed and finetuned runs keep their Q scale).
     """
 
+    # Buffers registered in __init__ (declared here for the type checker: nn.Module attributes are untyped).
+    value: torch.Tensor
+    percentiles: torch.Tensor
+
     def __init__(self, tau: float) -> None:
         super().__init__()
         self.tau = tau

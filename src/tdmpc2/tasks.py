@@ -72,17 +72,23 @@ def task_dims(task: str) -> tuple[int, int]:
 
 
 def task_set_facts(name: str) -> dict:
-    """Facts of a multitask set: task list, per-task dims, padded obs/action dims and episode lengths."""
-    tasks = TASK_SETS[name]
-    dims = [task_dims(t) for t in tasks]
+    """Facts of a task set (mt30, mt80 or ``set:...``) known without building an env: task list, per-task dims,
+    padded obs/action dims and episode lengths. KeyError naming the tasks without static facts (tasks of other
+    domains than DMControl and Meta-World: :func:`tdmpc2.envs.multitask.set_facts` reads theirs from the envs)."""
+    tasks = set_tasks(name)
+    facts = [static_task_facts(t) for t in tasks]
+    unknown = [t for t, f in zip(tasks, facts, strict=True) if f is None]
+    if unknown:
+        raise KeyError(f"no static dimensions known for tasks {unknown} of {set_label(name)}: their envs tell")
+    known = [f for f in facts if f is not None]
     return {
         "tasks": list(tasks),
-        "obs_dims": [d[0] for d in dims],
-        "action_dims": [d[1] for d in dims],
-        "obs_dim": max(d[0] for d in dims),
-        "action_dim": max(d[1] for d in dims),
+        "obs_dims": [f[0] for f in known],
+        "action_dims": [f[1] for f in known],
+        "obs_dim": max(f[0] for f in known),
+        "action_dim": max(f[1] for f in known),
         # agent steps per episode: DMControl 500, Meta-World 100 (spec §2.11)
-        "episode_lengths": [100 if t.startswith("mw-") else 500 for t in tasks],
+        "episode_lengths": [f[2] for f in known],
     }
 
 
@@ -108,3 +114,152 @@ def task_index(tasks: tuple[str, ...] | list[str], task: int | str) -> int:
 def task_list(tasks: tuple[str, ...] | list[str], text: str) -> list[int]:
     """Ids of a comma-separated list of task names or ids (``eval_tasks=mw-reach,3``)."""
     return [task_index(tasks, t) for t in text.split(",") if t.strip()]
+
+
+# --- task sets of your own (``task=set:...``) -------------------------------------------------------------------
+
+SET_PREFIX = "set:"
+# Episode length in agent steps (after action repeat) of the domains whose tasks have static facts (spec §2.11).
+_DMC_EPISODE_LENGTH = 500
+_METAWORLD_EPISODE_LENGTH = 100
+
+
+class TaskSetError(ValueError):
+    """A task set that cannot be read: the message names the entry (and file line) that is wrong."""
+
+
+def is_task_set(name: str) -> bool:
+    """Whether ``name`` names a task set: ``mt30``, ``mt80`` or one of your own, ``set:<task>,<task>,...`` or
+    ``set:<file>``."""
+    return name in TASK_SETS or name.startswith(SET_PREFIX)
+
+
+def is_custom_set(name: str) -> bool:
+    """Whether ``name`` is a task set of your own (``set:...``)."""
+    return name.startswith(SET_PREFIX)
+
+
+def _set_entries(body: str) -> tuple[list[tuple[str, str]], str | None]:
+    """The (task name, where it was written) entries of the text after ``set:``, and the file they come from.
+
+    A text without a comma that names an existing file (or ends in ``.txt``) is a file of one task per line with
+    ``#`` comments; anything else is a comma-separated list of task names.
+    """
+    from pathlib import Path
+
+    text = body.strip()
+    if "," not in text and (Path(text).is_file() or text.endswith(".txt")):
+        path = Path(text)
+        if not path.is_file():
+            raise TaskSetError(f"task set file {text!r} does not exist (task=set:<file> reads one task per line)")
+        entries = []
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            for item in line.split("#", 1)[0].split(","):
+                if item.strip():
+                    entries.append((item.strip(), f"{text}, line {number}"))
+        return entries, text
+    items = [t.strip() for t in text.split(",")]
+    return [(t, f"entry {i + 1}") for i, t in enumerate(items) if t], None
+
+
+def set_tasks(name: str) -> tuple[str, ...]:
+    """The task names of any task set, in task-id order (the id of a task is its position): ``mt30``, ``mt80``,
+    ``set:cartpole-swingup,reacher-easy`` or ``set:path/to/tasks.txt`` (one task per line, ``#`` comments).
+
+    Every name of a set of your own must be a task that ``make_env`` knows (any domain: DMControl, Meta-World,
+    ``gym/<id>``, ``dmc/<domain>-<task>``, registered or ``module:factory`` envs); an unknown one raises
+    TaskSetError with the closest names. Sets cannot be nested and a task cannot be listed twice.
+    """
+    if name in TASK_SETS:
+        return TASK_SETS[name]
+    if not is_custom_set(name):
+        raise TaskSetError(f"{name!r} is not a task set: use mt30, mt80, set:<task>,<task>,... or set:<file>")
+    from .envs.registry import UnknownTaskError, find_domain
+
+    entries, source = _set_entries(name[len(SET_PREFIX):])
+    if not entries:
+        what = f"file {source!r} lists" if source else f"{name!r} lists"
+        raise TaskSetError(f"task set {what} no tasks: give at least one, e.g. set:cartpole-swingup,reacher-easy")
+    seen: dict[str, str] = {}
+    for task, where in entries:
+        if is_task_set(task):
+            raise TaskSetError(f"task set {where}: {task!r} is a task set; sets cannot be nested, list its tasks")
+        if task in seen:
+            raise TaskSetError(f"task set {where}: {task!r} is listed twice (first at {seen[task]}); each task "
+                               "has one id")
+        try:
+            find_domain(task)
+        except UnknownTaskError as e:
+            hint = " (and no file of that name exists)" if source is None and len(entries) == 1 else ""
+            raise TaskSetError(f"task set {where}: {e}{hint}") from None
+        seen[task] = where
+    return tuple(task for task, _ in entries)
+
+
+def canonical_set_name(name: str) -> str:
+    """The name that fully determines a set: ``mt30``/``mt80`` as they are, a set of your own as
+    ``set:<task>,<task>,...`` (a ``set:<file>`` is read here, so a run and its checkpoints record the list itself
+    and do not depend on the file later)."""
+    if name in TASK_SETS:
+        return name
+    return SET_PREFIX + ",".join(set_tasks(name))
+
+
+def set_slug(name: str) -> str:
+    """A short file-system-safe name of a set for run folders: ``mt30``, ``set-cartpole-swingup+reacher-easy``, or
+    for long lists ``set-<N>tasks-<hash of the list>``."""
+    if name in TASK_SETS:
+        return name
+    import hashlib
+    import re
+
+    tasks = set_tasks(name)
+    joined = "+".join(re.sub(r"[^A-Za-z0-9_.+-]", "_", t) for t in tasks)
+    if len(joined) <= 60:
+        return f"set-{joined}"
+    digest = hashlib.sha1(",".join(tasks).encode()).hexdigest()[:8]
+    return f"set-{len(tasks)}tasks-{digest}"
+
+
+def set_label(name: str) -> str:
+    """A name of a set for messages: the name itself, shortened for long lists of your own."""
+    if name in TASK_SETS or len(name) <= 80:
+        return name
+    tasks = set_tasks(name)
+    return f"set:{','.join(tasks[:3])},... ({len(tasks)} tasks)"
+
+
+def describe_set_difference(old: tuple[str, ...] | list[str], new: tuple[str, ...] | list[str],
+                            old_label: str = "the checkpoint", new_label: str = "the given set") -> str:
+    """What differs between two task lists (task ids are positions, so the order matters too)."""
+    old, new = list(old), list(new)
+    only_old = [t for t in old if t not in new]
+    only_new = [t for t in new if t not in old]
+    parts = [f"{old_label} has {len(old)} tasks, {new_label} {len(new)}"]
+    if only_old:
+        parts.append(f"only in {old_label}: {', '.join(only_old[:8])}{' ...' if len(only_old) > 8 else ''}")
+    if only_new:
+        parts.append(f"only in {new_label}: {', '.join(only_new[:8])}{' ...' if len(only_new) > 8 else ''}")
+    if not only_old and not only_new:
+        moved = next(i for i, (a, b) in enumerate(zip(old, new, strict=True)) if a != b)
+        parts.append(f"the same tasks in another order (task ids are positions): id {moved} is {old[moved]} in "
+                     f"{old_label}, {new[moved]} in {new_label}")
+    return "; ".join(parts)
+
+
+def static_task_facts(task: str) -> tuple[int, int, int] | None:
+    """(obs_dim, action_dim, episode_length) of a DMControl or Meta-World task of the paper known without building
+    its env (spec §5, §2.11); None for other tasks, whose facts come from their env."""
+    if task in DMC_TASKS:
+        return (*task_dims(task), _DMC_EPISODE_LENGTH)
+    if task in METAWORLD_TASKS:
+        return (*task_dims(task), _METAWORLD_EPISODE_LENGTH)
+    return None
+
+
+def task_domain(task: str) -> str:
+    """The registry domain of a task name (``dmcontrol``, ``metaworld``, ``gym``, ``custom`` ...); nothing is
+    imported but the registry."""
+    from .envs.registry import find_domain
+
+    return find_domain(task).name

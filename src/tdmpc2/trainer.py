@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -14,7 +15,7 @@ from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError, seed_steps_for
 from .envs import EnvSpec, make_env
-from .envs.vector import make_vector_env
+from .envs.vector import SyncVectorEnv, make_vector_env
 from .evaluation import _evaluate_side_by_side, evaluate, evaluate_tasks, normalized_score  # noqa: F401
 from .logger import Logger
 from .runs import (
@@ -180,8 +181,10 @@ class OnlineTrainer:
                                  f"{self.seed_steps:,}")
 
     @property
-    def env(self):
+    def env(self) -> gym.Env:
         """The first training env (sync backend), for code written against the single-env trainer."""
+        if not isinstance(self.envs, SyncVectorEnv):
+            raise AttributeError("the envs of vector_backend=async live in worker processes")
         return self.envs.envs[0]
 
     # -- checkpoints -----------------------------------------------------------------------------------------
@@ -264,10 +267,15 @@ class OnlineTrainer:
         warm_start = self.agent.plan_mean
         # Seeded by the step, so a resumed run evaluates on the same initial states as an uninterrupted one.
         seed = int(np.random.SeedSequence([self.cfg.seed, 1_000_003, step]).generate_state(1)[0]) % 2**31
+        # Planning draws from the global RNGs: a stop that cuts the evaluation short restores them, so the
+        # checkpoint written next holds the state from before the evaluation and the resumed run, which evaluates
+        # this step again, continues exactly as an uninterrupted one.
+        rng = ckpt_io.rng_state()
         metrics = evaluate(self.agent, self.eval_env, episodes, seed=seed, video=video,
-                           task=0 if self.task_ids is not None else None, stop=self.stop)
+                           task=0 if self.task_ids is not None else None, stop=self.stop, abandon=True)
         self.agent.plan_mean = warm_start
         if metrics.pop("episodes") < episodes:
+            ckpt_io.set_rng_state(rng)
             return False
         row = {"agent_step": step, "episode": self.episodes, **metrics, "eval_episodes": episodes,
                "elapsed_time": self._elapsed()}
@@ -343,9 +351,11 @@ class OnlineTrainer:
         todo = list(ended)
         for _ in range(10):
             seeds = self._reset_seeds(todo)
+            resets = self.env_resets
+            assert resets is not None  # set by _reset_seeds
             again = []
             for i, obs in zip(todo, self.envs.reset(todo, seeds), strict=True):
-                self.env_resets[i] += 1
+                resets[i] += 1
                 slots[i].begin(self._new_episode(obs), step)
                 if nonfinite_parts(obs):
                     slots[i].t = -1  # reported as step 0: the reset
@@ -412,6 +422,12 @@ class OnlineTrainer:
         forced = False
         try:
             with stop.handle_signals():
+                if not stop and step <= cfg.steps:
+                    where = (f"at agent step {step:,}: the checkpoint {self.ckpt_path} is current" if step
+                             else "before the first agent step: nothing to save")
+                    with stop.nothing_to_save(f"while compiling, {where}; rerun the same command with resume=true "
+                                              "to continue"):
+                        agent.warm_up(N)
                 if self.pending_updates and not stop:
                     # Owed by the agent step before the stop (e.g. the rest of the seed_steps pretraining updates).
                     self.pending_updates = self._run_updates(self.pending_updates, metrics, slots)
@@ -434,9 +450,9 @@ class OnlineTrainer:
                     if step <= self.seed_steps and self.num_updates == 0:
                         actions = [torch.from_numpy(a).float() for a in envs.sample_actions()]
                     else:
-                        obs = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
+                        latest = torch.stack([s.ep["obs"][-1] for s in slots])  # (N, *obs_shape)
                         t0 = torch.tensor([s.t == 0 for s in slots])  # (N,): warm start except at an env's first step
-                        actions = list(agent.act(obs, t0=t0, task=self.task_ids))  # one batched planning call
+                        actions = list(agent.act(latest, t0=t0, task=self.task_ids))  # one batched planning call
                     if self.action_mask is not None:
                         actions = [a * self.action_mask for a in actions]
                     actions_np = [a.numpy() for a in actions]

@@ -34,7 +34,7 @@ WIDTH = 118
 class ExtraKey(NamedTuple):
     """A key a command takes besides the configuration's (``tdmpc2 bench repeats=...``)."""
 
-    default: int
+    default: int | float | str | None
     allowed: str
     meaning: str
 
@@ -46,14 +46,64 @@ BENCH_KEYS: dict[str, ExtraKey] = {
                                               "one seed episode (0: no loop; give at least two episodes)"),
 }
 
+# Keys of `tdmpc2 embeddings` (it takes no configuration keys; embeddings.main parses these with these defaults).
+EMBEDDINGS_KEYS: dict[str, ExtraKey] = {
+    "checkpoint": ExtraKey(None, "path", "the checkpoint of a multitask model (ours or an official one); required"),
+    "out": ExtraKey(None, "folder or none", "where <checkpoint name>-task-embeddings.png and .csv are written "
+                                            "(none: the checkpoint's folder)"),
+    "task": ExtraKey(None, "mt30, mt80, set:<task>,<task>,..., set:<file> or none",
+                     "the set the model was trained on, for its task names (none: recorded in our checkpoints; an "
+                     "official one with 30 or 80 task embeddings is mt30 or mt80)"),
+    "perplexity": ExtraKey(30.0, "number > 0", "t-SNE perplexity, clipped to (number of tasks - 1) / 3 for small sets"),
+    "seed": ExtraKey(0, "integer >= 0", "t-SNE random_state (the same plot every time)"),
+}
+
+# Keys of `tdmpc2 dataset <subcommand>` (no configuration keys; datasets.main parses these with these defaults).
+DATASET_KEYS: dict[str, ExtraKey] = {
+    "path": ExtraKey(None, "path", "info: the dataset folder, a folder of *.pt chunks or one chunk (or give it "
+                                   "positionally)"),
+    "src": ExtraKey(None, "path", "convert: the folder of released *.pt chunks (or the first positional argument)"),
+    "out": ExtraKey(None, "path", "convert, export: the new dataset folder (convert: or the second positional "
+                                  "argument)"),
+    "task": ExtraKey(None, "mt30, mt80, set:<task>,... or none", "the task set (export: required; info/convert: "
+                                                                 "none = recorded, or inferred from the dims)"),
+    "runs": ExtraKey(None, "DIR,DIR,...", "export: finished online runs; each one's saved replay buffer "
+                                          "(<run>/buffer, save_buffer=true) and the task in its config.json"),
+    "checkpoints": ExtraKey(None, "FILE,FILE,...", "export: single-task checkpoints to roll out with the planner"),
+    "episodes": ExtraKey(10, "integer >= 1", "export: episodes rolled out per checkpoint"),
+    "seed": ExtraKey(1, "integer >= 0", "export: rollout episode i is reset with seed + i"),
+    "explore": ExtraKey("false", "true or false", "export: roll out with the training-time exploration noise "
+                                                  "(false: as in evaluation)"),
+    "device": ExtraKey("auto", "auto, cpu, cuda, cuda:N or mps", "export: where the rollouts plan"),
+    "row_length": ExtraKey("auto", "auto, none or integer >= 2", "export: steps per dataset row; longer episodes "
+                                                                 "are cut (auto: the released data's, 501 for mt30 and"
+                                                                 " 101 for mt80; none: whole episodes)"),
+    "overwrite": ExtraKey("false", "true or false", "convert, export: replace an existing dataset at out"),
+    "progress": ExtraKey("true", "true or false", "progress lines on stderr"),
+}
+_DATASET_SUBKEYS: dict[str, tuple[str, ...]] = {
+    "info": ("path", "task", "progress"),
+    "convert": ("src", "out", "task", "overwrite", "progress"),
+    "export": ("task", "out", "runs", "checkpoints", "episodes", "seed", "explore", "device", "row_length",
+               "overwrite", "progress"),
+}
+
+
+def dataset_keys_for(subcommand: str) -> tuple[str, ...]:
+    """The keys ``tdmpc2 dataset <subcommand>`` takes."""
+    return _DATASET_SUBKEYS[subcommand]
+
+
 # Keys whose values validate() checks in code rather than through the tables.
-ALLOWED_BY_CODE = {"device": "auto, cpu, cuda, cuda:N or mps"}
+ALLOWED_BY_CODE = {"device": "auto, cpu, cuda, cuda:N or mps",
+                   "finetune_set": "mt30, mt80, set:<task>,<task>,..., set:<file> or none"}
 
 COMMANDS: dict[str, tuple[str, str, str]] = {
     # command: (usage line, summary, description)
-    "train": ("tdmpc2 train key=value ...", "train an agent (online; offline for mt30/mt80)",
-              "Online training on one task; offline training from data_dir for the task sets mt30/mt80 (steps and "
-              "eval_freq then count updates). `tdmpc2 key=value ...` is the same."),
+    "train": ("tdmpc2 train key=value ...", "train an agent (online; offline for task sets)",
+              "Online training on one task; offline training from data_dir for the task sets mt30/mt80 and sets of "
+              "your own, task=set:<task>,<task>,... or task=set:<file> (steps and eval_freq then count updates). "
+              "`tdmpc2 key=value ...` is the same."),
     "evaluate": ("tdmpc2 evaluate checkpoint=PATH key=value ...", "evaluate a checkpoint",
                  "Evaluate a checkpoint (ours or an official one): one line per episode with its return, then the "
                  "mean. Keys not given are the checkpoint's own; an official checkpoint needs task and model_size "
@@ -67,7 +117,22 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "cartpole-swingup here."),
     "tasks": ("tdmpc2 tasks", "list the task names and their pip extras",
               "List every task name by domain, with the pip extra each domain needs. Takes no keys."),
+    "embeddings": ("tdmpc2 embeddings checkpoint=PATH [out=DIR]", "t-SNE plot of a model's task embeddings",
+                   "Draw a 2-D t-SNE of the learned task embeddings of a multitask checkpoint (ours, of mt30, mt80 "
+                   "or a set:..., or an official one), coloured by domain and labelled by task, as the paper's "
+                   "appendix figure, to <name>-task-embeddings.png; the coordinates go to <name>-task-embeddings.csv "
+                   "(task, domain, x, y). Embeddings are taken as the model uses them (rows of norm > 1 scaled to "
+                   "1). Needs the plot extra: pip install 'tdmpc2[plot]' (matplotlib, scikit-learn)."),
 }
+COMMANDS["dataset"] = (
+    "tdmpc2 dataset {info PATH | convert SRC DST | export task=SET out=DIR runs=...} key=value ...",
+    "check, convert and export multitask datasets",
+    "Datasets for offline training (tdmpc2 train task=SET data_dir=DIR). `info PATH` checks a dataset or *.pt "
+    "chunks in full (shapes, dims, task ids and counts per task, row boundaries and lengths, NaN/inf, non-zero "
+    "padded dims) and prints a summary; exit status 1 when a check fails. `convert SRC DST` turns released *.pt "
+    "chunks into the memory-mapped layout, which training reads without loading it into memory. `export` makes a "
+    "dataset of a task set from finished online runs (their saved replay buffers) and/or fresh rollouts of "
+    "checkpoints, with obs and actions zero-padded to the set's dims and the set's task ids.")
 ALIASES = {"eval": "evaluate"}
 
 
@@ -172,6 +237,16 @@ def command_help(command: str) -> str:
     out = [f"usage: {usage}", "", *textwrap.wrap(description, WIDTH), ""]
     if command == "tasks":
         return "\n".join(out)
+    if command == "dataset":  # its own keys only, per subcommand
+        out.append("keys (key=default [allowed values] meaning):")
+        for key, extra in DATASET_KEYS.items():
+            out += _entry(key, _fmt_value(extra.default), extra.allowed, extra.meaning)
+        return "\n".join(out)
+    if command == "embeddings":  # its own keys only (no configuration keys)
+        out.append("keys (key=default [allowed values] meaning):")
+        for key, extra in EMBEDDINGS_KEYS.items():
+            out += _entry(key, _fmt_value(extra.default), extra.allowed, extra.meaning)
+        return "\n".join(out)
     out += [*textwrap.wrap("Keys (key=default [allowed values] meaning). Values are typed as on the reference's "
                            "command line: true/false, none, 1e6, 5*1000000.", WIDTH), ""]
     if command == "bench":
@@ -200,5 +275,5 @@ def wants_help(args: list[str]) -> bool:
     return any(a in HELP_FLAGS for a in args)
 
 
-__all__ = ["BENCH_KEYS", "COMMANDS", "allowed_text", "command_help", "default_text", "keys_help", "main_help",
-           "meaning_text", "wants_help"]
+__all__ = ["BENCH_KEYS", "COMMANDS", "DATASET_KEYS", "EMBEDDINGS_KEYS", "allowed_text", "command_help",
+           "dataset_keys_for", "default_text", "keys_help", "main_help", "meaning_text", "wants_help"]

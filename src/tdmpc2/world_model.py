@@ -8,7 +8,7 @@ concatenated to the inputs of every component and padded action dimensions are m
 from __future__ import annotations
 
 import copy
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -29,6 +29,16 @@ from .nn import (
     weight_init,
 )
 
+_Layer = TypeVar("_Layer", bound=nn.Module)
+
+
+def _layer(layers: nn.Sequential | nn.ModuleList, i: int, kind: type[_Layer]) -> _Layer:
+    """``layers[i]``, checked to be a ``kind`` (indexing a Sequential or ModuleList gives a plain Module)."""
+    layer = layers[i]
+    if not isinstance(layer, kind):
+        raise TypeError(f"layer {i} is a {type(layer).__name__}, expected a {kind.__name__}")
+    return layer
+
 
 class WorldModel(nn.Module):
     """TD-MPC2 world model.
@@ -40,6 +50,10 @@ class WorldModel(nn.Module):
         action_dims: per-task true action dims (multitask only) used to build the action masks.
         episodic: build the termination head.
     """
+
+    # Buffers registered in __init__ (declared for the type checker; action_masks exists in multitask models only).
+    bins: torch.Tensor
+    action_masks: torch.Tensor
 
     def __init__(
         self,
@@ -57,7 +71,7 @@ class WorldModel(nn.Module):
         self.multitask = action_dims is not None
         self.task_dim = cfg.effective_task_dim if self.multitask else 0
         t, a, z, h = self.task_dim, action_dim, cfg.latent_dim, cfg.mlp_dim
-        if self.multitask:
+        if action_dims is not None:
             self.task_emb = nn.Embedding(len(action_dims), t, max_norm=1)
             masks = torch.zeros(len(action_dims), action_dim)
             for i, dim in enumerate(action_dims):
@@ -75,8 +89,8 @@ class WorldModel(nn.Module):
         self.Qs = Ensemble(cfg.num_q, z + t + a, [h, h], cfg.num_bins, dropout=cfg.dropout)
         self.apply(weight_init)
         # Zero the last layers of reward and Q: initial predictions are exactly 0 (spec §2.1). pi is not zeroed.
-        nn.init.zeros_(self.reward[-1].weight)
-        nn.init.zeros_(self.Qs.layers[-1].weight)
+        nn.init.zeros_(_layer(self.reward, -1, nn.Linear).weight)
+        nn.init.zeros_(_layer(self.Qs.layers, -1, EnsembleLinear).weight)
         self.target_Qs = copy.deepcopy(self.Qs).requires_grad_(False)
         self.target_Qs.train(False)
         self.register_buffer("bins", tmath.bin_values(cfg.num_bins, cfg.vmin, cfg.vmax), persistent=False)
@@ -87,9 +101,9 @@ class WorldModel(nn.Module):
         self.target_Qs.train(False)  # target Qs never use dropout (spec §2.1, "Dropout status")
         return self
 
-    def param_groups(self, lr: float, enc_lr_scale: float) -> list[dict]:
+    def param_groups(self, lr: float, enc_lr_scale: float) -> list[dict[str, Any]]:
         """Optimizer parameter groups of the world model (the policy prior has its own optimizer)."""
-        groups = [
+        groups: list[dict[str, Any]] = [
             {"params": list(self.encoder.parameters()), "lr": lr * enc_lr_scale},
             {"params": list(self.dynamics.parameters())},
             {"params": list(self.reward.parameters())},
@@ -136,35 +150,45 @@ class WorldModel(nn.Module):
         """Append the task embedding: x (..., D) -> (..., D + task_dim)."""
         if not self.multitask:
             return x
+        if task is None:
+            raise ValueError("a multitask world model needs task ids")
         # task must broadcast against x's leading dims: (B,) for (T, B, D) inputs, (N, 1) for (N, S, D).
         emb = self.task_emb(task.long()).expand(*x.shape[:-1], -1)
         return torch.cat([x, emb.to(x.dtype)], dim=-1)
 
     def _mask(self, task: torch.Tensor | None) -> torch.Tensor | None:
-        return self.action_masks[task.long()] if self.multitask else None
+        if not self.multitask:
+            return None
+        if task is None:
+            raise ValueError("a multitask world model needs task ids")
+        return self.action_masks[task.long()]
 
     # -- components ------------------------------------------------------------------------------------------
     def encode(self, obs: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         """obs (..., *obs_shape) -> z (..., latent_dim)."""
         if self.cfg.obs == "rgb":
             lead = obs.shape[: obs.dim() - 3]
-            z = self.encoder(obs.reshape(-1, *obs.shape[-3:]))
+            z: torch.Tensor = self.encoder(obs.reshape(-1, *obs.shape[-3:]))
             return z.view(*lead, -1)
-        return self.encoder(self._with_task(obs, task))
+        z = self.encoder(self._with_task(obs, task))
+        return z
 
     def next(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         """Latent dynamics: z (..., L), a (..., A) -> z' (..., L)."""
-        return self.dynamics(torch.cat([self._with_task(z, task), a], dim=-1))
+        z_next: torch.Tensor = self.dynamics(torch.cat([self._with_task(z, task), a], dim=-1))
+        return z_next
 
     def reward_logits(self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         """(..., L), (..., A) -> (..., num_bins) reward logits."""
-        return self.reward(torch.cat([self._with_task(z, task), a], dim=-1))
+        logits: torch.Tensor = self.reward(torch.cat([self._with_task(z, task), a], dim=-1))
+        return logits
 
     def termination_logits(self, z: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         """(..., L) -> (..., 1) termination logits (episodic tasks only)."""
         if self.termination is None:
             raise RuntimeError("the termination head exists only with episodic=true")
-        return self.termination(self._with_task(z, task))
+        logits: torch.Tensor = self.termination(self._with_task(z, task))
+        return logits
 
     def pi(self, z: torch.Tensor, task: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Sample from the squashed-Gaussian policy prior (spec §2.3).
@@ -175,11 +199,13 @@ class WorldModel(nn.Module):
             -A_active * pre-squash log-prob; ``squashed``: the squashed policy's entropy estimate -log pi(a|z);
             ``paper``: the paper-era formula.
         """
-        mean, raw = self.pi_net(self._with_task(z, task)).chunk(2, dim=-1)
+        out: torch.Tensor = self.pi_net(self._with_task(z, task))
+        mean, raw = out.chunk(2, dim=-1)
         mean, raw = mean.float(), raw.float()
         log_std = tmath.log_std_from_raw(raw, self.cfg.log_std_min, self.cfg.log_std_max)
         eps = torch.randn_like(mean)
         mask = self._mask(task)
+        action_dims: torch.Tensor | float  # (..., 1) per row with task masks, else A
         if mask is not None:
             mean, log_std, eps = mean * mask, log_std * mask, eps * mask
             action_dims = mask.sum(-1, keepdim=True)
@@ -217,7 +243,8 @@ class WorldModel(nn.Module):
         """Q logits of all (or the selected) ensemble members: (..., L), (..., A) -> (M, ..., num_bins)."""
         x = torch.cat([self._with_task(z, task), a], dim=-1)
         net = self.target_Qs if target else self.Qs
-        return net(x, detach=detach, members=members)
+        logits: torch.Tensor = net(x, detach=detach, members=members)
+        return logits
 
     def q_value(
         self, z: torch.Tensor, a: torch.Tensor, task: torch.Tensor | None = None,
@@ -238,11 +265,14 @@ class WorldModel(nn.Module):
         """The dynamics and reward MLPs' first two layers stacked as a two-member ensemble (see
         :meth:`next_and_reward`), or None where that path is off (no fused kernels, dropout in those layers). Built
         once per planning call: the copies cost one pass over those weights, not one per horizon step."""
-        d1, r1 = self.dynamics[0], self.reward[0]
+        d1, r1 = _layer(self.dynamics, 0, NormedLinear), _layer(self.reward, 0, NormedLinear)
         if not (use_fused_kernel(d1.weight, d1.fused) and d1.dropout is None and r1.dropout is None):
             return None
-        d2, r2 = self.dynamics[1], self.reward[1]
-        pair = lambda a, b: torch.stack([a, b])
+        d2, r2 = _layer(self.dynamics, 1, NormedLinear), _layer(self.reward, 1, NormedLinear)
+
+        def pair(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            return torch.stack([a, b])
+
         return {
             "w1": torch.cat([d1.weight, r1.weight]),  # (2h, in): one matmul for both first layers
             "xb1": pair(d1.bias, r1.bias),
@@ -265,8 +295,9 @@ class WorldModel(nn.Module):
         one batched matmul for their second (BENCHMARKS.md). Same function, other rounding."""
         x = torch.cat([self._with_task(z, task), a], dim=-1)
         if paired is None:
-            return self.dynamics(x), tmath.two_hot_inv(self.reward(x), self.bins)
-        lead, h = x.shape[:-1], self.dynamics[0].out_features
+            z_next: torch.Tensor = self.dynamics(x)
+            return z_next, tmath.two_hot_inv(self.reward(x), self.bins)
+        lead, h = x.shape[:-1], _layer(self.dynamics, 0, NormedLinear).out_features
         y = F.linear(x.reshape(-1, x.shape[-1]), paired["w1"])  # (N, 2h)
         y = y.view(-1, 2, h).transpose(0, 1)  # (2, N, h): the kernel reads the rows in place
         y = kernels.ln_mish(y, paired["g1"], paired["b1"], x_bias=paired["xb1"])

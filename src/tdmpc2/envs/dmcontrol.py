@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from typing import ClassVar
+from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; glfw (the default) fails without a display
 
@@ -13,8 +13,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
-from .spec import EnvSpec
+from .spec import EnvSpec, space_shape
 from .wrappers import ActionRepeat
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 ACTION_REPEAT = 2
 EPISODE_LENGTH = 500  # agent steps (= DMC's 1000 control steps under action repeat 2)
@@ -67,9 +70,8 @@ class DMControlEnv(gym.Env):
     "fast" without MSAA, shadows and reflections (:func:`set_fast_rendering`), for observations and videos alike.
     """
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
-
     def __init__(self, task: str, seed: int, render_size: int = 384, render: str = "reference") -> None:
+        self.metadata = {"render_modes": ["rgb_array"]}
         self.task = task
         self._env = load_dm_env(task, seed)
         if render == "fast":
@@ -94,7 +96,7 @@ class DMControlEnv(gym.Env):
     def _obs(self, ts) -> np.ndarray:
         return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in ts.observation.values()])
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         if seed is not None:
             # dm_control draws initial states from the task's RandomState; reseeding it makes reset(seed) exact.
@@ -110,7 +112,8 @@ class DMControlEnv(gym.Env):
         terminated = bool(last and ts.discount == 0.0)
         return self._obs(ts), float(ts.reward or 0.0), terminated, bool(last and not terminated), {"success": 0.0}
 
-    def render(self, size: int | None = None) -> np.ndarray:
+    # gymnasium annotates render() as returning an unbound TypeVar, which no concrete override can match.
+    def render(self, size: int | None = None) -> np.ndarray:  # type: ignore[override]
         size = size or self.render_size
         return self.physics.render(size, size, camera_id=self.camera_id)
 
@@ -122,12 +125,16 @@ class PixelObs(gym.Wrapper):
 
     def __init__(self, env: gym.Env, size: int = 64, frames: int = 3) -> None:
         super().__init__(env)
+        base = env.unwrapped
+        if not isinstance(base, DMControlEnv):
+            raise TypeError(f"PixelObs renders DMControl envs, got {type(base).__name__}")
+        self._base = base
         self.size, self.frames = size, frames
         self._stack: deque[np.ndarray] = deque(maxlen=frames)
         self.observation_space = gym.spaces.Box(0, 255, (3 * frames, size, size), np.uint8)
 
     def _frame(self) -> np.ndarray:
-        return np.ascontiguousarray(self.env.unwrapped.render(self.size).transpose(2, 0, 1))
+        return np.ascontiguousarray(self._base.render(self.size).transpose(2, 0, 1))
 
     def reset(self, **kwargs):
         _, info = self.env.reset(**kwargs)
@@ -142,7 +149,7 @@ class PixelObs(gym.Wrapper):
         return np.concatenate(self._stack), reward, terminated, truncated, info
 
 
-def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     """Build a DMControl task with the reference settings (action repeat 2, 500 agent steps)."""
     env: gym.Env = DMControlEnv(task, cfg.seed, render=cfg.render)
     env = ActionRepeat(env, ACTION_REPEAT)
@@ -152,8 +159,8 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     spec = EnvSpec(
         task=task,
         domain="dmcontrol",
-        obs_shape=tuple(env.observation_space.shape),
-        action_dim=int(env.action_space.shape[0]),
+        obs_shape=space_shape(env.observation_space),
+        action_dim=space_shape(env.action_space)[0],
         episode_length=EPISODE_LENGTH,
         action_repeat=ACTION_REPEAT,
         can_terminate=False,

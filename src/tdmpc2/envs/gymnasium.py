@@ -24,14 +24,17 @@ import difflib
 import importlib
 import inspect
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, TimeLimit
 
-from .spec import EnvSpec
+from .spec import EnvSpec, space_shape
 from .wrappers import Float32Obs, NormalizeActions, SuccessInfo
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 DEFAULT_EPISODE_LENGTH = 1000  # agent steps, for envs without a time limit of their own (as in the reference)
 
@@ -39,7 +42,7 @@ DEFAULT_EPISODE_LENGTH = 1000  # agent steps, for envs without a time limit of t
 # --- helpers shared by the non-DMC adapters -----------------------------------------------------------------
 
 
-def require_state_obs(cfg, task: str, domain: str) -> None:
+def require_state_obs(cfg: Config, task: str, domain: str) -> None:
     """Raise ValueError unless ``cfg.obs == "state"``: pixel observations exist for DMControl only."""
     if cfg.obs != "state":
         raise ValueError(
@@ -198,7 +201,7 @@ def _check_spaces(env: gym.Env, task: str) -> gym.Env:
     return env
 
 
-def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     """Build ``gym/<id>``, a registered custom name, or a ``module:factory`` entry point.
 
     Returns the wrapped env (actions in [-1, 1], float32 observations, ``info["success"]``, seeded with
@@ -239,8 +242,8 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     spec = EnvSpec(
         task=task,
         domain=domain,
-        obs_shape=tuple(env.observation_space.shape),
-        action_dim=int(env.action_space.shape[0]),
+        obs_shape=space_shape(env.observation_space),
+        action_dim=space_shape(env.action_space)[0],
         episode_length=episode_length,
         action_repeat=1,
         can_terminate=True,

@@ -43,14 +43,17 @@ import ctypes
 import os
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 
 from .gymnasium import SeedOnFirstReset, require_state_obs
-from .spec import EnvSpec
+from .spec import EnvSpec, space_shape
 from .wrappers import ActionRepeat, NormalizeActions, SuccessInfo
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 ACTION_REPEAT = 2
 EPISODE_LENGTH = 100  # agent steps (200 simulator control steps)
@@ -216,7 +219,7 @@ class ManiSkillEnv(gym.Wrapper):
             kwargs["control_mode"] = control_mode
         super().__init__(gym.make(env_id, **kwargs))
         self.env_id = env_id
-        base = self.env.unwrapped
+        base: Any = self.env.unwrapped  # ManiSkill's BaseEnv (untyped): single_*_space, evaluate()
         space = base.single_action_space
         obs_space = base.single_observation_space
         if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
@@ -256,7 +259,8 @@ class ManiSkillEnv(gym.Wrapper):
         terminated = bool(info.get("fail", False))
         return self._obs(obs), float(self._np(reward).reshape(-1)[0]), terminated, False, info
 
-    def render(self) -> np.ndarray:
+    # gymnasium annotates render() as returning an unbound TypeVar, which no concrete override can match.
+    def render(self) -> np.ndarray:  # type: ignore[override]
         """RGB frame (384 x 384 x 3, uint8) of ManiSkill's human render camera."""
         frame = self._np(self.env.render())
         return np.ascontiguousarray(frame[0] if frame.ndim == 4 else frame)
@@ -282,7 +286,7 @@ def _build(env_id: str, control_mode: str | None) -> ManiSkillEnv:
         raise
 
 
-def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     """Build a ManiSkill3 task with the reference settings (action repeat 2, 100 agent steps, success at the
     final step), seeded with ``cfg.seed`` at the first reset. State observations only.
 
@@ -305,8 +309,8 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     spec = EnvSpec(
         task=task,
         domain="maniskill",
-        obs_shape=tuple(env.observation_space.shape),
-        action_dim=int(env.action_space.shape[0]),
+        obs_shape=space_shape(env.observation_space),
+        action_dim=space_shape(env.action_space)[0],
         episode_length=EPISODE_LENGTH,
         action_repeat=ACTION_REPEAT,
         can_terminate=base.has_fail,

@@ -14,7 +14,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; glfw (the default) fails without a display
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import mujoco
@@ -24,8 +24,11 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 from metaworld.sawyer_xyz_env import SawyerMocapBase
 
 from .gymnasium import mujoco_renderer, require_state_obs
-from .spec import EnvSpec
+from .spec import EnvSpec, space_shape
 from .wrappers import ActionRepeat, Float32Obs, NormalizeActions, SuccessInfo
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 ACTION_REPEAT = 2
 EPISODE_LENGTH = 100  # agent steps (200 simulator steps; Meta-World's own limit of 500 is never reached)
@@ -55,8 +58,9 @@ def _reset_mocap_welds(self: SawyerMocapBase) -> None:
 def apply_mujoco4_patch() -> None:
     """Install :func:`_reset_mocap_welds` on metaworld's base class (idempotent; done at import time)."""
     if SawyerMocapBase.reset_mocap_welds is not _reset_mocap_welds:
-        SawyerMocapBase._tdmpc2_original_reset_mocap_welds = SawyerMocapBase.reset_mocap_welds
-        SawyerMocapBase.reset_mocap_welds = _reset_mocap_welds
+        cls: Any = SawyerMocapBase  # replacing a method of a typed class: done through an untyped alias
+        cls._tdmpc2_original_reset_mocap_welds = SawyerMocapBase.reset_mocap_welds
+        cls.reset_mocap_welds = _reset_mocap_welds
 
 
 apply_mujoco4_patch()
@@ -82,21 +86,24 @@ class MetaWorldEnv(gym.Wrapper):
             from .registry import UnknownTaskError
 
             raise UnknownTaskError(f"metaworld has no environment {name!r} (from task {task!r})")
-        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[name](seed=seed)
+        # metaworld types the dict's values as type[SawyerXYZEnv], but the goal-observable classes it builds
+        # replace __init__ with one that takes the seed.
+        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[name](seed=seed)  # type: ignore[call-arg]
         env._freeze_rand_vec = False  # new goal and object positions at every reset (the constructor froze)
         env.seeded_rand_vec = True
         env.seed(seed)
         super().__init__(env)
+        self._mw = env  # the metaworld env itself (self.env is typed as a plain gym.Env)
         self.task = task
         self.render_size = render_size
         model = env.model
         model.cam_pos[model.camera(RENDER_CAMERA).id] = RENDER_CAMERA_POS
         self._renderer: mujoco.Renderer | None = None
-        self._zero_action = np.zeros(env.action_space.shape, dtype=np.float32)
+        self._zero_action = np.zeros(space_shape(env.action_space), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
-            self.env.seed(seed)
+            self._mw.seed(seed)
         obs, info = self.env.reset()
         # The reference steps once with a zero action after every reset and discards the result, so the first
         # observation an agent sees is one simulator step old. Kept for fidelity (it only shifts the start).
@@ -105,7 +112,8 @@ class MetaWorldEnv(gym.Wrapper):
         info["success"] = 0.0
         return obs, info
 
-    def render(self, size: int | None = None) -> np.ndarray:
+    # gymnasium annotates render() as returning an unbound TypeVar, which no concrete override can match.
+    def render(self, size: int | None = None) -> np.ndarray:  # type: ignore[override]
         """RGB frame (size x size x 3, uint8) from the moved corner2 camera.
 
         Uses ``mujoco.Renderer`` without shadows and reflections (about 4x faster on a CPU renderer than
@@ -115,8 +123,8 @@ class MetaWorldEnv(gym.Wrapper):
         size = size or self.render_size
         if self._renderer is None or (self._renderer.height, self._renderer.width) != (size, size):
             self._close_renderer()
-            self._renderer = mujoco_renderer(self.env.unwrapped.model, size)
-        self._renderer.update_scene(self.env.unwrapped.data, camera=RENDER_CAMERA)
+            self._renderer = mujoco_renderer(self._mw.model, size)
+        self._renderer.update_scene(self._mw.data, camera=RENDER_CAMERA)
         return np.ascontiguousarray(self._renderer.render()[::-1])
 
     def _close_renderer(self) -> None:
@@ -129,7 +137,7 @@ class MetaWorldEnv(gym.Wrapper):
         super().close()
 
 
-def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     """Build a Meta-World task with the reference settings (action repeat 2, 100 agent steps, success at the
     final step). State observations only: ``obs=rgb`` is a ValueError."""
     require_state_obs(cfg, task, "Meta-World")
@@ -142,8 +150,8 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     spec = EnvSpec(
         task=task,
         domain="metaworld",
-        obs_shape=tuple(env.observation_space.shape),
-        action_dim=int(env.action_space.shape[0]),
+        obs_shape=space_shape(env.observation_space),
+        action_dim=space_shape(env.action_space)[0],
         episode_length=EPISODE_LENGTH,
         action_repeat=ACTION_REPEAT,
         can_terminate=False,

@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; glfw (the defau
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import mujoco
@@ -27,8 +27,11 @@ import numpy as np
 from gymnasium.wrappers import TimeLimit
 
 from .gymnasium import SeedOnFirstReset, mujoco_renderer, require_state_obs
-from .spec import EnvSpec
+from .spec import EnvSpec, space_shape
 from .wrappers import Float32Obs, NormalizeActions, SuccessInfo
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 EPISODE_LENGTH = 100  # agent steps = simulator control steps (no action repeat)
 RENDER_SIZE = 384
@@ -83,7 +86,7 @@ class MyoSuiteEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, render_size: int = RENDER_SIZE) -> None:
         super().__init__(env)
         self.render_size = render_size
-        self._renderer = None
+        self._renderer: mujoco.Renderer | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -93,13 +96,15 @@ class MyoSuiteEnv(gym.Wrapper):
         obs, reward, _terminated, _truncated, info = self.env.step(action)
         return obs, float(reward), False, False, info
 
-    def render(self, size: int | None = None) -> np.ndarray:
+    # gymnasium annotates render() as returning an unbound TypeVar, which no concrete override can match.
+    def render(self, size: int | None = None) -> np.ndarray:  # type: ignore[override]
         """RGB frame (size x size x 3, uint8), without shadows and reflections (faster on CPU renderers)."""
         size = size or self.render_size
+        sim: Any = self.env.unwrapped  # MyoSuite's MuJoCo env (untyped): model and data
         if self._renderer is None or (self._renderer.height, self._renderer.width) != (size, size):
             self._close_renderer()
-            self._renderer = mujoco_renderer(self.env.unwrapped.model, size)
-        self._renderer.update_scene(self.env.unwrapped.data, camera=RENDER_CAMERA)
+            self._renderer = mujoco_renderer(sim.model, size)
+        self._renderer.update_scene(sim.data, camera=RENDER_CAMERA)
         return self._renderer.render().copy()
 
     def _close_renderer(self) -> None:
@@ -112,7 +117,7 @@ class MyoSuiteEnv(gym.Wrapper):
         super().close()
 
 
-def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     """Build a MyoSuite hand task with the reference settings (no action repeat, 100 agent steps, success =
     ``solved`` at the final step), seeded with ``cfg.seed`` at the first reset. State observations only."""
     require_state_obs(cfg, task, "MyoSuite")
@@ -132,8 +137,8 @@ def make(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
     spec = EnvSpec(
         task=task,
         domain="myosuite",
-        obs_shape=tuple(env.observation_space.shape),
-        action_dim=int(env.action_space.shape[0]),
+        obs_shape=space_shape(env.observation_space),
+        action_dim=space_shape(env.action_space)[0],
         episode_length=EPISODE_LENGTH,
         action_repeat=1,
         can_terminate=False,

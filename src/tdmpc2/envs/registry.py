@@ -12,11 +12,15 @@ import difflib
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
 
 from .. import tasks as T
 from .spec import EnvSpec
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 
 class UnknownTaskError(ValueError):
@@ -100,6 +104,6 @@ def import_adapter(domain: Domain):
     return importlib.import_module(domain.module)
 
 
-def make_single(task: str, cfg) -> tuple[gym.Env, EnvSpec]:
+def make_single(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     domain = find_domain(task)
     return import_adapter(domain).make(task, cfg)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
 
 
 @dataclass(frozen=True)
@@ -38,3 +41,11 @@ class EnvSpec:
     def multitask(self) -> bool:
         """Whether the agent is conditioned on a task id (a task set, or finetuning a multitask model)."""
         return len(self.tasks) > 0
+
+
+def space_shape(space: gym.Space[Any]) -> tuple[int, ...]:
+    """The shape of an observation or action space (a Box: (D,), (C, H, W) or (A,)); an error for spaces without
+    one (e.g. Dict), which the adapters flatten or refuse before they build an EnvSpec."""
+    if space.shape is None:
+        raise TypeError(f"expected a space with a shape (a Box), got {space}")
+    return tuple(space.shape)

@@ -25,14 +25,19 @@ import pickle
 import signal
 import traceback
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import numpy as np
 
 from .spec import EnvSpec
 
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from ..config import Config
+
 #: What ``step`` returns per env: (obs, reward, terminated, truncated, info), as ``gymnasium.Env.step``.
-StepResult = tuple[np.ndarray, float, bool, bool, dict]
+StepResult = tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]
 
 
 class VectorEnv:
@@ -61,7 +66,7 @@ class VectorEnv:
 class SyncVectorEnv(VectorEnv):
     """The N envs in this process. With N = 1 the calls are exactly those of a plain single-env loop."""
 
-    def __init__(self, envs: list, spec: EnvSpec) -> None:
+    def __init__(self, envs: list[gym.Env], spec: EnvSpec) -> None:
         self.envs = envs
         self.num_envs = len(envs)
         self.spec = spec
@@ -89,7 +94,7 @@ def _send_error(conn, error: BaseException) -> None:
         conn.send(("error", (RuntimeError(f"{type(error).__name__}: {error}"), tb)))
 
 
-def _worker(conn, cfg, seed: int, custom: tuple | None) -> None:
+def _worker(conn, cfg: Config, seed: int, custom: tuple | None) -> None:
     """Body of one async worker: build the env, then serve (command, argument) requests until "close".
     ``custom``: the registry entry of ``cfg.task`` when it is a registered custom env (a fresh interpreter does
     not have it)."""
@@ -149,7 +154,7 @@ class AsyncVectorEnv(VectorEnv):
         seeds: one seed per env.
     """
 
-    def __init__(self, cfg, seeds: Sequence[int]) -> None:
+    def __init__(self, cfg: Config, seeds: Sequence[int]) -> None:
         from .registry import CUSTOM
 
         ctx = mp.get_context("spawn")  # not fork: see the module docstring
@@ -232,7 +237,7 @@ class AsyncVectorEnv(VectorEnv):
             self.close()
 
 
-def make_vector_env(cfg, num_envs: int | None = None, backend: str | None = None) -> VectorEnv:
+def make_vector_env(cfg: Config, num_envs: int | None = None, backend: str | None = None) -> VectorEnv:
     """Build ``num_envs`` (default ``cfg.num_envs``) envs of ``cfg.task``; env ``i`` gets seed ``cfg.seed + i``.
 
     ``backend`` (default ``cfg.vector_backend``): "sync" (in-process) or "async" (one worker process per env).
