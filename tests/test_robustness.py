@@ -415,6 +415,34 @@ def test_resume_refuses_architecture_changes_and_logs_other_changes(tmp_path, ca
 
 
 # -- compiled default path --------------------------------------------------------------------------------------
+def check_warm_up(agent, calls_made: list[dict]) -> None:
+    """Wrap ``agent.warm_up`` (run by the trainer before its loop) to check that it runs every compiled graph and
+    leaves no trace: weights, optimizer states, gradients, the running scale, the warm-start means and the torch RNG
+    state are as before, the model in eval mode. Appends the compiled calls it made to ``calls_made``."""
+    warm_up = agent.warm_up
+
+    def checked(n_envs: int) -> None:
+        names = ("_plan_fn", "_model_loss_fn", "_pi_loss_fn")
+        originals = {name: getattr(agent, name) for name in names}
+        calls = {name: signal_at_call(agent, name, 0) for name in names}  # counting only
+        before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+        optim = repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())
+        scale, mean, rng = agent.scale.value.clone(), agent.plan_mean.clone(), torch.get_rng_state()
+        warm_up(n_envs)
+        for name, fn in originals.items():
+            setattr(agent, name, fn)
+        calls_made.append({k: c[0] for k, c in calls.items()})
+        for k, v in agent.model.state_dict().items():
+            assert torch.equal(v, before[k]), k
+        assert all(p.grad is None for p in agent.model.parameters())
+        assert (repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())) == optim
+        assert torch.equal(agent.scale.value, scale) and torch.equal(agent.plan_mean, mean)
+        assert torch.equal(torch.get_rng_state(), rng)
+        assert not agent.model.training
+
+    agent.warm_up = checked
+
+
 def test_signals_on_the_compiled_default_path(tmp_path):
     """compile / dtype / fused_kernels at their defaults (compiled planner and losses, our C++ kernels where they
     build): SIGTERM while the compiled planner runs, SIGINT inside a compiled update, SIGTERM during an evaluation
@@ -443,7 +471,10 @@ def test_signals_on_the_compiled_default_path(tmp_path):
 
     # During planning: the 5th training planning call (agent step 65; the warm-up before the loop made 3, the
     # evaluation at step 0 40), from a thread while the compiled graph runs.
-    _, result = run(lambda t: signal_at_call(t.agent, "_plan_fn", 3 + 40 + 5, signal.SIGTERM))
+    warmed: list[dict] = []
+    _, result = run(lambda t: (check_warm_up(t.agent, warmed),
+                               signal_at_call(t.agent, "_plan_fn", 3 + 40 + 5, signal.SIGTERM)))
+    assert warmed == [{"_plan_fn": 3, "_model_loss_fn": 1, "_pi_loss_fn": 1}]
     assert result.interrupted and not result.forced and result.step == 66
     assert_consistent(ckpt_io.load_file(path))
     # During an update (inside the compiled world-model loss): the 10th update after the resume (after the
@@ -505,30 +536,6 @@ def test_evaluate_command_stops_between_episodes(tmp_path, monkeypatch, capsys):
     assert code == 0 and "stopped (SIGINT) after 1 of 3 episodes" in out
     assert f"{SHORT}: reward" in out and "(1 episodes)" in out
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-
-
-def test_warm_up_compiles_and_leaves_no_trace():
-    """TDMPC2.warm_up runs the compiled planner (training and evaluation calls) and both compiled losses, and
-    leaves weights, optimizer states, gradients, the running scale, the warm-start means and the RNG as before."""
-    from tdmpc2.agent import TDMPC2
-    from tdmpc2.envs import make_env
-
-    cfg = parse_overrides([*tiny_overrides(compile="true", dtype="float32"), "task=cartpole-balance"])
-    _, spec = make_env(cfg)
-    agent = TDMPC2(cfg, spec)
-    calls = {name: signal_at_call(agent, name, 0) for name in ("_plan_fn", "_model_loss_fn", "_pi_loss_fn")}
-    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
-    optim = repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())
-    scale, mean, rng = agent.scale.value.clone(), agent.plan_mean.clone(), torch.get_rng_state()
-    agent.warm_up(2)
-    assert {k: c[0] for k, c in calls.items()} == {"_plan_fn": 3, "_model_loss_fn": 1, "_pi_loss_fn": 1}
-    for k, v in agent.model.state_dict().items():
-        assert torch.equal(v, before[k]), k
-    assert all(p.grad is None for p in agent.model.parameters())
-    assert (repr(agent.optim.state_dict()), repr(agent.pi_optim.state_dict())) == optim
-    assert torch.equal(agent.scale.value, scale) and torch.equal(agent.plan_mean, mean)
-    assert torch.equal(torch.get_rng_state(), rng)
-    assert not agent.model.training
 
 
 def test_a_signal_while_nothing_to_save_exits_at_once_with_code_0():

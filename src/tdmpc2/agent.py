@@ -211,7 +211,10 @@ class TDMPC2:
         if update:
             H, B, A = cfg.horizon, cfg.batch_size, spec.action_dim
             dev = self.device
-            zeros = lambda *shape: torch.zeros(*shape, device=dev)
+
+            def zeros(*shape: int) -> torch.Tensor:
+                return torch.zeros(*shape, device=dev)
+
             task = torch.zeros(B, dtype=torch.long, device=dev) if spec.multitask else None
             obs = torch.zeros(H + 1, B, *spec.obs_shape, dtype=obs_dtype, device=dev)
             self.model.train()

@@ -204,7 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv or argv[0] in usage.HELP_FLAGS:
         # `tdmpc2 help train` is `tdmpc2 train --help`
         topic = argv[1] if len(argv) > 1 else None
-        topic = usage.ALIASES.get(topic, topic)
+        topic = usage.ALIASES.get(topic, topic) if topic is not None else None
         print(usage.command_help(topic) if topic in usage.COMMANDS else usage.main_help())
         return 0
     command, args = argv[0], argv[1:]

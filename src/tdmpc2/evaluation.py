@@ -5,6 +5,9 @@ evaluate``: single-task episodes (:func:`evaluate`) and per-task evaluation of a
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -13,9 +16,13 @@ from .agent import TDMPC2
 from .runs import to_tensor
 from .stop import StopRequest
 
+if TYPE_CHECKING:
+    from .envs.multitask import MultitaskEnv
+
 
 def evaluate(
-    agent: TDMPC2, env, episodes: int, seed: int | None = None, video: list | None = None, task: int | None = None,
+    agent: TDMPC2, env: gym.Env, episodes: int, seed: int | None = None, video: list | None = None,
+    task: int | None = None,
     stop: StopRequest | None = None, on_episode=None, abandon: bool = False,
 ) -> dict:
     """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
@@ -77,7 +84,7 @@ def normalized_score(task: str, result: dict) -> float:
 
 
 def evaluate_tasks(
-    agent: TDMPC2, env, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
+    agent: TDMPC2, env: MultitaskEnv, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
     on_task=None, batched: bool = True, stop: StopRequest | None = None, video: list | None = None,
 ) -> dict:
     """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
@@ -126,7 +133,7 @@ def evaluate_tasks(
     return {"tasks": results, "normalized_score": score, "scored_tasks": scored, "mean": mean, "stopped": stopped}
 
 
-def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, seed: int | None,
+def _evaluate_side_by_side(agent: TDMPC2, env: MultitaskEnv, ids: list[int], episodes: int, seed: int | None,
                            stop: StopRequest | None = None, video: list | None = None) -> dict[int, dict]:
     """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
     one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
@@ -135,7 +142,7 @@ def _evaluate_side_by_side(agent: TDMPC2, env, ids: list[int], episodes: int, se
     n = len(ids)
     subs = [env.env(i) for i in ids]
     task = torch.tensor(ids)
-    stats = {i: {"r": [], "s": [], "l": []} for i in ids}
+    stats: dict[int, dict[str, list[float]]] = {i: {"r": [], "s": [], "l": []} for i in ids}
     for e in range(episodes):
         if stop:
             break

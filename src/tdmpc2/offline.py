@@ -26,6 +26,7 @@ from .buffer import ReplayBuffer
 from .config import Config, ConfigError
 from .datasets import describe_source
 from .envs import MissingExtraError, make_env
+from .envs.multitask import MultitaskEnv
 from .evaluation import evaluate_tasks, normalized_score
 from .logger import CountProgress, CSVLog, Logger
 from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, set_seed
@@ -91,6 +92,8 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
     from . import datasets as D
 
     name = cfg.task
+    if cfg.data_dir is None:
+        raise ConfigError(f"task={name}: offline training needs data_dir=PATH (the folder of the dataset)")
     data_dir = Path(cfg.data_dir)
     if D.is_dataset(data_dir):  # the episode-store layout of `tdmpc2 dataset convert/export`: memory-mapped
         return D.load_buffer(cfg, spec, max_rows=max_rows)
@@ -187,7 +190,10 @@ class OfflineTrainer:
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
         set_seed(cfg.seed)
-        self.env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
+        env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
+        if not isinstance(env, MultitaskEnv):  # make_env builds one for every task set
+            raise ConfigError(f"offline training needs a task set (mt30, mt80, set:...), got task={cfg.task!r}")
+        self.env = env
         self.eval_ids = eval_task_ids(cfg, self.env.tasks)
         self.agent = TDMPC2(cfg, self.spec)
         self.buffer = load_dataset(cfg, self.spec, max_rows=max_rows)

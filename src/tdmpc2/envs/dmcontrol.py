@@ -71,7 +71,7 @@ class DMControlEnv(gym.Env):
     """
 
     def __init__(self, task: str, seed: int, render_size: int = 384, render: str = "reference") -> None:
-        self.metadata = {"render_modes": ["rgb_array"]}
+        self.metadata = {"render_modes": ["rgb_array"]}  # an instance variable of gym.Env
         self.task = task
         self._env = load_dm_env(task, seed)
         if render == "fast":

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -40,10 +40,9 @@ class MultitaskEnv(gym.Env):
         built: envs already built (by id), e.g. those :func:`set_facts` built to read their dims.
     """
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
-
     def __init__(self, tasks: tuple[str, ...], make: MakeTask, obs_dim: int, action_dims: tuple[int, ...],
                  action_dim: int | None = None, built: dict[int, tuple[gym.Env, EnvSpec]] | None = None) -> None:
+        self.metadata = {"render_modes": ["rgb_array"]}  # an instance variable of gym.Env
         self.tasks = tuple(tasks)
         self.action_dims = tuple(action_dims)
         self._make = make
