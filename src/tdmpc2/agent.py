@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -18,6 +18,9 @@ from .logger import note_once
 from .planner import MPPI
 from .scale import RunningScale
 from .world_model import WorldModel
+
+if TYPE_CHECKING:
+    from .distributed import Dist
 
 #: The update metrics whose finiteness is tracked (see TDMPC2.nonfinite_updates).
 NONFINITE_KEYS = ("total_loss", "grad_norm", "pi_loss", "pi_grad_norm")
@@ -147,7 +150,11 @@ class TDMPC2:
         # and Tensor.backward() / Optimizer.step() inside a compiled function only cause graph breaks.
         self._model_loss_fn = self._model_loss
         self._pi_loss_fn = self._pi_loss
+        self._pi_q_fn = self._pi_q  # the data-parallel update's compiled part of the policy loss
         self._plan_fn = self.planner.plan
+        # Data-parallel training (tdmpc2.distributed; set by enable_distributed): None in a single process, whose
+        # update is then exactly the code below without the collectives.
+        self._dist: Dist | None = None
         self._cudagraphs = cfg.compile and self.device.type == "cuda"
         self._compile_pending = bool(cfg.compile)  # the first compiled call is announced (it takes minutes)
         if cfg.compile:
@@ -175,6 +182,7 @@ class TDMPC2:
                     ir_log.addFilter(_EmbeddingRenormNote())
             self._model_loss_fn = torch.compile(self._model_loss, dynamic=False, **opts)
             self._pi_loss_fn = torch.compile(self._pi_loss, dynamic=False, **opts)
+            self._pi_q_fn = torch.compile(self._pi_q, dynamic=False, **opts)
 
     def _note_compile(self) -> None:
         """Say once per process, before the first compiled call, why the program is silent for a while."""
@@ -220,7 +228,11 @@ class TDMPC2:
             self.model.train()
             loss, zs, _ = self._model_loss_fn(obs, zeros(H, B, A), zeros(H, B, 1), zeros(H, B, 1), task)
             loss.backward()
-            pi_loss, _, _ = self._pi_loss_fn(zs.detach(), task, self.scale.value)
+            if self._dist is None:
+                pi_loss, _, _ = self._pi_loss_fn(zs.detach(), task, self.scale.value)
+            else:  # the graph the data-parallel update compiles instead (no collectives here)
+                q, info = self._pi_q_fn(zs.detach(), task)
+                pi_loss, _ = self._pi_objective(q, info, self.scale.value)
             pi_loss.backward()
             self.model.eval()
             for p in self.model.parameters():
@@ -288,7 +300,8 @@ class TDMPC2:
         """One world-model and policy update on a batch; returns detached metric tensors (no host sync).
 
         Steps (spec §2.5): TD targets, world-model losses, clipped Adam step; policy loss on the detached latents,
-        its clipped Adam step; EMA of the target Qs.
+        its clipped Adam step; EMA of the target Qs. Data-parallel (:meth:`enable_distributed`): both gradients are
+        averaged over the ranks before clipping, and the running scale comes from every rank's Q values.
         """
         batch = batch.to(self.device)
         cfg, model = self.cfg, self.model
@@ -301,12 +314,19 @@ class TDMPC2:
             batch.obs, batch.action, batch.reward, batch.terminated, batch.task
         )
         total_loss.backward()
+        if self._dist is not None:  # data-parallel: clip and step with the gradients averaged over the ranks
+            self._dist.average_gradients(p for g in self.optim.param_groups for p in g["params"])
         metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm).detach()
         self.optim.step()
         self.optim.zero_grad(set_to_none=True)
 
-        pi_loss, new_scale, pi_metrics = self._pi_loss_fn(zs.detach(), batch.task, self.scale.value)
+        if self._dist is None:
+            pi_loss, new_scale, pi_metrics = self._pi_loss_fn(zs.detach(), batch.task, self.scale.value)
+        else:
+            pi_loss, new_scale, pi_metrics = self._pi_loss_distributed(zs.detach(), batch.task)
         pi_loss.backward()
+        if self._dist is not None:
+            self._dist.average_gradients(p for g in self.pi_optim.param_groups for p in g["params"])
         pi_metrics["pi_grad_norm"] = torch.nn.utils.clip_grad_norm_(
             model.pi_net.parameters(), cfg.grad_clip_norm
         ).detach()
@@ -403,22 +423,54 @@ class TDMPC2:
         zs: (H+1, B, L) detached latents. scale: the running scale's value (1,) before this update. Returns the loss,
         the updated scale value (1,) and detached metrics.
         """
-        cfg = self.cfg
-        with self._autocast:
-            action, info = self.model.pi(zs, task)
-            q = self.model.q_value(zs, action, task, reduce="avg", detach=True).float()
+        q, info = self._pi_q(zs, task)
         # As in the reference the running scale is first updated with this batch's Q at t=0, then divides; the new
         # value is returned and stored by the caller, so compiled code mutates no state.
         new_scale = self.scale.next_value(q[0].detach(), scale)
-        q = q / new_scale
-        per_step = -(cfg.entropy_coef * info["scaled_entropy"] + q).mean(dim=(1, 2))  # (H+1,)
+        pi_loss, metrics = self._pi_objective(q, info, new_scale)
+        return pi_loss, new_scale, metrics
+
+    def _pi_q(
+        self, zs: torch.Tensor, task: torch.Tensor | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The policy's actions at zs (H+1, B, L) and their Q (H+1, B, 1), float32 (avg of two random Qs, weights
+        detached); returns Q and the policy's info (entropies)."""
+        with self._autocast:
+            action, info = self.model.pi(zs, task)
+            q = self.model.q_value(zs, action, task, reduce="avg", detach=True).float()
+        return q, info
+
+    def _pi_objective(
+        self, q: torch.Tensor, info: dict[str, torch.Tensor], scale: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The policy loss from Q (H+1, B, 1) divided by the (already updated) scale (1,), and its metrics."""
+        q = q / scale
+        per_step = -(self.cfg.entropy_coef * info["scaled_entropy"] + q).mean(dim=(1, 2))  # (H+1,)
         pi_loss = (per_step * self._rho).mean()
         metrics = {
             "pi_loss": pi_loss.detach(),
             "pi_entropy": info["entropy"].mean().detach(),
             "pi_scaled_entropy": info["scaled_entropy"].mean().detach(),
         }
+        return pi_loss, metrics
+
+    def _pi_loss_distributed(
+        self, zs: torch.Tensor, task: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`_pi_loss` of a data-parallel update: Q in the (compiled) graph, the running scale from the Q at
+        t=0 of every rank's batch (gathered: (N * B, 1)), so it is the same on every rank and equals the scale of
+        one process with the whole batch; then the loss, eager (a few elementwise ops)."""
+        assert self._dist is not None
+        q, info = self._pi_q_fn(zs, task)
+        new_scale = self.scale.next_value(self._dist.gather(q[0].detach()), self.scale.value)
+        pi_loss, metrics = self._pi_objective(q, info, new_scale)
         return pi_loss, new_scale, metrics
+
+    def enable_distributed(self, dist: Dist) -> None:
+        """Train data-parallel from now on: rank 0's weights and scale are copied to every rank, and every update
+        averages the gradients over the ranks (see :mod:`tdmpc2.distributed`)."""
+        self._dist = dist
+        dist.broadcast_agent(self)
 
     def nonfinite_updates(self) -> list[str]:
         """The losses / gradient norms that were NaN or infinite in an update since the last call (one host sync),

@@ -223,10 +223,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             cfg = parse_overrides(args)
             result = train(cfg)
+            from .distributed import launched_rank
+
             if cfg.multitask:  # offline: steps are updates
-                print(f"done: {result.num_updates:,} updates; run dir {result.run_dir}")
+                done = f"done: {result.num_updates:,} updates; run dir {result.run_dir}"
             else:
-                print(f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}")
+                done = f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}"
+            if launched_rank() == 0:  # under torchrun rank 0 reports for the job
+                print(done)
             # A stop at a safe point (Ctrl-C, SIGTERM) is a normal end: the checkpoint is written; 130 only when a
             # second signal stopped it at once.
             return 130 if result.forced else 0
@@ -267,9 +271,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("stopped at once", file=sys.stderr)
         return 130
     except Exception as e:
+        from .distributed import DistributedError
         from .runs import NonFiniteError
 
-        if not isinstance(e, NonFiniteError):
+        if not isinstance(e, NonFiniteError | DistributedError):
             raise
         print(f"error: {e}", file=sys.stderr)
         return 1

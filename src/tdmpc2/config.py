@@ -192,6 +192,9 @@ class Config:
     # ours: a NaN/inf observation, reward or action from an environment: "error" stops the run naming the task,
     # episode and step (after a checkpoint of the state before); "skip_episode" drops that episode with a warning.
     nonfinite: str = "error"
+    # ours: data-parallel runs (torchrun): seconds a collective waits for the other ranks before the job stops
+    # with an error naming this rank (a rank that hangs; one that dies is reported sooner). PyTorch's default.
+    dist_timeout: float = 1800.0
     buffer_sampling: str = "trajectory"  # reference: episode uniform, then start; "window": uniform over windows
     eval_noise: bool = False  # reference evaluate.py quirk: exploration noise during evaluation
 
@@ -266,6 +269,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "min_std": (0.0, math.inf, False, False),
     "max_std": (0.0, math.inf, False, False),
     "entropy_coef": (0.0, math.inf, True, False),
+    "dist_timeout": (0.0, math.inf, False, False),
 }
 POSITIVE_INTS = (
     "eval_freq", "steps", "batch_size", "buffer_size", "iterations", "num_samples", "num_elites",
@@ -389,6 +393,8 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
                           "resume); false: in memory only, a resumed run starts from an empty buffer"),
     "nonfinite": (_RUN, "a NaN/inf observation, reward or action from the environment: error (stop, naming task, "
                         "episode and step) or skip_episode (drop that episode with a warning)"),
+    "dist_timeout": (_RUN, "several processes (torchrun): seconds to wait for the other ranks at a collective before "
+                           "the job stops with an error"),
 }
 
 _ARITH = re.compile(r"^\s*(-?[\d_.eE+]+)\s*([+\-*/])\s*(-?[\d_.eE+]+)\s*$")

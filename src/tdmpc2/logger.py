@@ -109,10 +109,17 @@ class CSVLog:
 
 class Logger:
     """Writes ``eval.csv`` (``step`` = environment frames, as in the published results), ``train.csv`` (every
-    loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B."""
+    loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B.
+
+    ``rank`` > 0 (the other processes of a data-parallel run, :mod:`tdmpc2.distributed`): writes nothing, shows no
+    progress, and prints only warnings, prefixed ``rank <r>:``; rank 0 logs for the run."""
 
     def __init__(self, cfg: Config, run_dir: Path, total_steps: int, action_repeat: int,
-                 resume_step: int | None = None, unit: str = "agent steps", has_success: bool = True) -> None:
+                 resume_step: int | None = None, unit: str = "agent steps", has_success: bool = True,
+                 rank: int = 0) -> None:
+        self.rank = rank
+        if rank != 0:
+            cfg = cfg.replace(save_csv=False, tensorboard=False, enable_wandb=False, progress=False)
         self.cfg = cfg
         # Whether the domain reports success (Meta-World, MyoSuite, ManiSkill): only then does the console table
         # have a success column (eval.csv keeps its columns either way).
@@ -127,7 +134,8 @@ class Logger:
         for log in (self.eval_log, self.train_log):
             if log is not None:
                 log.truncate_after(resume_step)  # a fresh run (None) starts empty files
-        atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n", run_dir / "config.json")
+        if rank == 0:
+            atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n", run_dir / "config.json")
         self._tb = None
         if cfg.tensorboard:
             try:
@@ -218,6 +226,10 @@ class Logger:
         self._external("train", row, row["step"])
 
     def info(self, message: str) -> None:
+        if self.rank != 0:
+            if message.lstrip().startswith("warning"):
+                print(f"rank {self.rank}: {message.strip()}", flush=True)
+            return
         self._clear_progress()
         print(message, flush=True)
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt_io
+from . import distributed
 from . import tasks as T
 from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
@@ -177,6 +178,12 @@ class OfflineTrainer:
     checkpoint (an evaluation cut short runs again on resume). A non-finite loss or gradient norm (checked at
     every log row and before every checkpoint) stops the run with :class:`~tdmpc2.runs.NonFiniteError`
     without saving, so the last good checkpoint is kept.
+
+    Data-parallel (``torchrun --nproc_per_node=R``, :mod:`tdmpc2.distributed`): every rank loads the dataset and
+    samples its own batches of ``batch_size`` (sampler seed ``seed + RANK_SEED_STRIDE * rank``; after a resume
+    ``[seed, step, rank]``), so an update learns from R x ``batch_size`` slices; ``steps`` counts updates, as in one
+    process. Rank 0 evaluates (the others wait) and writes the logs and checkpoints; on resume every rank loads
+    rank 0's checkpoint.
     """
 
     def __init__(self, cfg: Config, max_rows: int | None = None, stop: StopRequest | None = None) -> None:
@@ -189,7 +196,11 @@ class OfflineTrainer:
         self.stop = stop if stop is not None else StopRequest()
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
-        set_seed(cfg.seed)
+        self.dist = distributed.current()
+        self.rank = self.dist.rank if self.dist is not None else 0
+        if self.dist is not None:
+            self.stop.defer(self.dist.any_rank, announce=self.dist.is_main)
+        set_seed(distributed.rank_seed(cfg.seed, self.rank))
         env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
         if not isinstance(env, MultitaskEnv):  # make_env builds one for every task set
             raise ConfigError(f"offline training needs a task set (mt30, mt80, set:...), got task={cfg.task!r}")
@@ -197,6 +208,8 @@ class OfflineTrainer:
         self.eval_ids = eval_task_ids(cfg, self.env.tasks)
         self.agent = TDMPC2(cfg, self.spec)
         self.buffer = load_dataset(cfg, self.spec, max_rows=max_rows)
+        if self.rank != 0:  # this rank's own batches of the same dataset
+            self.buffer.rng = np.random.default_rng(distributed.rank_seed(cfg.seed, self.rank))
         self.step = 0
         self.evals: list[dict] = []
         self.elapsed_before = 0.0
@@ -206,11 +219,12 @@ class OfflineTrainer:
         if resumed:
             notes = self._restore()
         # The Logger serves the progress line and TensorBoard/W&B; the CSVs here have their own columns.
-        self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates")
-        ckpt_io.atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n",
-                                  self.run_dir / "config.json")
+        self.logger = Logger(cfg.replace(save_csv=False), self.run_dir, cfg.steps, 1, unit="updates", rank=self.rank)
+        if self.rank == 0:
+            ckpt_io.atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n",
+                                      self.run_dir / "config.json")
         self.csv: dict[str, CSVLog] = {}
-        if cfg.save_csv:
+        if cfg.save_csv and self.rank == 0:
             for name in ("eval", "train"):
                 self.csv[name] = CSVLog(self.run_dir / f"{name}.csv", key="iteration")
                 # A fresh run starts empty files; a resumed one drops the rows written after its checkpoint (a
@@ -221,6 +235,10 @@ class OfflineTrainer:
                          + (f"; resumed at update {self.step:,}" if resumed else ""))
         for note in notes:
             self.logger.info(note)
+        if self.dist is not None:
+            self.logger.info(f"data-parallel: {self.dist.world_size} processes on {self.dist.device.type}, batches "
+                             f"of {cfg.batch_size} each (global batch {self.dist.world_size * cfg.batch_size})")
+            self.agent.enable_distributed(self.dist)  # rank 0's weights everywhere
 
     # -- checkpoints -----------------------------------------------------------------------------------------
     def _state(self, step: int) -> dict:
@@ -231,6 +249,8 @@ class OfflineTrainer:
         """models/checkpoint.pt (for resume; the one before is kept as checkpoint.prev.pt), and the same checkpoint
         under the names ``also``. Refused when an update since the last check was non-finite."""
         self._check_updates(step)
+        if self.rank != 0:  # rank 0 writes the run's checkpoints
+            return
         state = ckpt_io.make_checkpoint(self.agent, self._state(step))
         ckpt_io.save_rotating(state, self.ckpt_path)
         for path in (self.run_dir / "models" / name for name in also):
@@ -254,7 +274,9 @@ class OfflineTrainer:
         self.step, self.evals, self.elapsed_before = t["step"], list(t["evals"]), t["elapsed"]
         ckpt_io.set_rng_state(ckpt["rng"])
         # The dataset is reloaded from data_dir; only the sampling stream continues from a fresh seed per resume.
-        self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step])
+        self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step] + ([self.rank] if self.rank else []))
+        if self.rank != 0:  # rank 0's RNG state was loaded: this rank's own (dropout masks, policy noise)
+            torch.manual_seed(distributed.rank_seed(self.cfg.seed, self.rank) + self.step)
         return notes
 
     # -- logging ---------------------------------------------------------------------------------------------
@@ -264,12 +286,25 @@ class OfflineTrainer:
         self.logger.log("pretrain" if name == "eval" else name, row, step)
 
     def _eval(self, step: int) -> bool:
-        """Evaluate and log; False when a stop cut it short (not recorded: it runs again on resume)."""
+        """Evaluate and log; False when a stop cut it short (not recorded: it runs again on resume).
+        Data-parallel: rank 0 evaluates, the others wait for its result and record it too."""
+        if self.dist is None:
+            return self._evaluate(step, self.stop)
+        before = len(self.evals)
+        done = self._evaluate(step, self.stop.local()) if self.rank == 0 else None
+        done, row = self.dist.from_main((done, self.evals[-1] if len(self.evals) > before else None), waiting=True)
+        if self.rank != 0 and row is not None:
+            self.evals.append(row)
+        if not done:
+            self.stop.agree()  # rank 0 has a stop pending: now every rank stops
+        return bool(done)
+
+    def _evaluate(self, step: int, stop: StopRequest) -> bool:
         if self.cfg.eval_episodes == 0:
             return True
         video: list | None = [] if self.cfg.save_video else None  # the first episode of the first task
         out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids, seed=self.cfg.seed,
-                             video=video, stop=self.stop)
+                             video=video, stop=stop)
         if out["stopped"]:
             return False
         row: dict = {"iteration": step, "normalized_score": out["normalized_score"]}
@@ -300,7 +335,7 @@ class OfflineTrainer:
         forced = False
         try:
             with stop.handle_signals():
-                while step < cfg.steps and not stop:
+                while step < cfg.steps and not stop.agree():  # data-parallel: the ranks agree here
                     if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
                         if not self._eval(step):
                             break  # stopped during the evaluation: it runs again on resume
@@ -335,5 +370,6 @@ class OfflineTrainer:
             self._save(step, "final.pt")
         self.env.close()
         self.logger.close()
-        (self.run_dir / "evals.json").write_text(json.dumps(self.evals, indent=1))
+        if self.rank == 0:
+            (self.run_dir / "evals.json").write_text(json.dumps(self.evals, indent=1))
         return TrainResult(agent, step, step, 0, self.evals, self.run_dir, interrupted, forced)

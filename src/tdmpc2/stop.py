@@ -9,6 +9,12 @@ unrelated ``RuntimeError`` from inductor's shims.
 
 A second SIGINT/SIGTERM while a stop is pending stops at once: the handler raises ``KeyboardInterrupt`` (nothing
 is saved then; the last checkpoint stays as it was).
+
+In a data-parallel run (:mod:`tdmpc2.distributed`) the ranks must stop after the same update: there a signal only
+makes a stop *pending* on the rank that got it (:meth:`StopRequest.defer`), and the loops call :meth:`agree` at
+their safe points, where the ranks exchange their pending flags and all of them stop together. A repeated signal
+within :data:`REPEAT_WINDOW` seconds of the first is the same stop there (Ctrl-C reaches every rank from the
+terminal and again from torchrun, which forwards it).
 """
 
 from __future__ import annotations
@@ -17,9 +23,12 @@ import contextlib
 import os
 import signal
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: Seconds after a first signal in which another one does not count as a second (deferred, data-parallel runs).
+REPEAT_WINDOW = 3.0
 
 
 class StopRequest:
@@ -30,9 +39,37 @@ class StopRequest:
         self.reason: str | None = None  # "SIGINT", "SIGTERM" or the reason given to request()
         self.count = 0  # signals received while handling them
         self._exit_message: str | None = None  # set by nothing_to_save()
+        # Data-parallel runs (defer()): requests wait here until the ranks agree on them at a safe point.
+        self._agree: Callable[[bool], bool] | None = None
+        self.pending: str | None = None
+        self._first_signal = 0.0
+        self.announce = True  # say on stderr that a signal was received (off on the ranks other than 0)
 
     def __bool__(self) -> bool:
         return self.reason is not None
+
+    def defer(self, agree: Callable[[bool], bool], announce: bool = True) -> None:
+        """From now on a request (or signal) is only pending until :meth:`agree`, which calls ``agree(pending)``
+        (True when any rank has one pending; the same on every rank) at a safe point of the loop."""
+        self._agree = agree
+        self.announce = announce
+        if self.reason is not None and self.pending is None:
+            self.pending, self.reason = self.reason, None
+
+    def agree(self) -> bool:
+        """``bool(self)`` at a safe point. In a deferred (data-parallel) run every rank calls it at the same
+        points; a stop pending on any rank becomes a stop on all of them (reason: this rank's, or
+        "stop on another rank")."""
+        if self._agree is not None and self.reason is None and self._agree(self.pending is not None):
+            self.reason = self.pending or "stop on another rank"
+        return self.reason is not None
+
+    def local(self) -> StopRequest:
+        """A view whose truth is this process's own request, pending or agreed: for code that runs on one rank
+        only (rank 0's evaluation), which may give up early without the others."""
+        view = _LocalStop()
+        view.source = self
+        return view
 
     @property
     def forced(self) -> bool:
@@ -41,23 +78,33 @@ class StopRequest:
 
     def request(self, reason: str = "request") -> None:
         """Ask the loop to stop at its next safe point (what the signal handler does; also usable from code)."""
-        if self.reason is None:
+        if self._agree is not None:
+            if self.pending is None:
+                self.pending = reason
+        elif self.reason is None:
             self.reason = reason
 
     def _handler(self, signum: int, frame) -> None:
+        if self._agree is not None and self.count and time.monotonic() - self._first_signal < REPEAT_WINDOW:
+            return  # the same stop, delivered twice (terminal and launcher)
         self.count += 1
+        if self.count == 1:
+            self._first_signal = time.monotonic()
         self.request(signal.Signals(signum).name)
+        reason = self.reason or self.pending
         if self._exit_message is not None:
             # The run's state is its last checkpoint (or nothing yet): exit now instead of waiting for the code
             # running, typically a compile that may take minutes, to reach a safe point. Logs are flushed row by row.
             with contextlib.suppress(OSError):
-                os.write(2, f"\nstopped ({self.reason}) {self._exit_message}\n".encode())
+                os.write(2, f"\nstopped ({reason}) {self._exit_message}\n".encode())
             os._exit(0)
         if self.count >= 2:
             raise KeyboardInterrupt
+        if not self.announce:
+            return
         # os.write, not print: a handler that prints can re-enter a half-written buffered stream.
         with contextlib.suppress(OSError):
-            os.write(2, f"\n{self.reason}: stopping at the next safe point (a checkpoint is written); "
+            os.write(2, f"\n{reason}: stopping at the next safe point (a checkpoint is written); "
                         "send it again to stop at once\n".encode())
 
     @contextlib.contextmanager
@@ -87,3 +134,12 @@ class StopRequest:
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
+
+
+class _LocalStop(StopRequest):
+    """:meth:`StopRequest.local`: true once its source has a stop requested here, pending or agreed."""
+
+    source: StopRequest
+
+    def __bool__(self) -> bool:
+        return bool(self.source) or self.source.pending is not None

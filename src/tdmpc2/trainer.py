@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt_io
+from . import distributed
 from .agent import TDMPC2, resolve_fast_path
 from .buffer import ReplayBuffer
 from .config import Config, ConfigError, seed_steps_for
@@ -103,6 +104,16 @@ class OnlineTrainer:
     not recorded and runs again on resume. A resumed run resets its envs with the seeds an uninterrupted run would
     use (:func:`reset_seed`); stopped at an episode boundary it continues exactly as the uninterrupted run.
 
+    Data-parallel (``torchrun --nproc_per_node=R``, :mod:`tdmpc2.distributed`): every rank runs this loop with its
+    own ``num_envs`` envs (seeds ``seed + RANK_SEED_STRIDE * rank + i``), replay buffer, batches of ``batch_size``
+    and UTD, so one update step learns from R x ``batch_size`` slices and the job collects R x ``steps`` agent steps
+    in all (``steps`` and the counters are per rank). Evaluations and periodic checkpoints follow the rule of
+    N > 1 envs above (at vector step starts, the same steps on every rank), even with one env per rank. Rank 0
+    evaluates (the others wait) and writes the run folder (logs of its own episodes, evaluations, videos, the
+    checkpoint with the weights); rank r > 0 keeps its buffer in ``<run dir>/rank<r>/buffer`` and its own state
+    (counters, RNGs, buffer index; no weights) in ``<run dir>/rank<r>/models/checkpoint.pt``, written at the same
+    steps, so a resume continues every rank where it was.
+
     Non-finite numbers (``nonfinite``): an env's NaN/inf observation, reward or (planned or random) action stops
     the run with :class:`NonFiniteError` naming the task, episode and step, after a checkpoint of the state before
     that step; ``nonfinite=skip_episode`` drops that episode with a warning instead. A non-finite loss or gradient
@@ -124,9 +135,20 @@ class OnlineTrainer:
         self.num_envs = cfg.num_envs
         self.run_dir = cfg.run_dir
         self.ckpt_path = self.run_dir / "models" / CHECKPOINT_NAME
-        set_seed(cfg.seed)
+        # Data-parallel (see the class docstring); single process: dist None, rank 0, seed = cfg.seed.
+        self.dist = distributed.current()
+        self.rank = self.dist.rank if self.dist is not None else 0
+        self.seed = distributed.rank_seed(cfg.seed, self.rank)
+        if self.dist is not None:
+            self.stop.defer(self.dist.any_rank, announce=self.dist.is_main)
+        # Evaluations and checkpoints at vector step starts (the same steps on every rank), not episode boundaries.
+        self._vector_schedule = self.num_envs > 1 or self.dist is not None
+        self._all_can_sample = False  # data-parallel: every rank's buffer holds a full slice (then stays so)
+        self.rank_dir = self.run_dir if self.rank == 0 else self.run_dir / f"rank{self.rank}"
+        self.state_path = self.rank_dir / "models" / CHECKPOINT_NAME  # rank 0: ckpt_path
+        set_seed(self.seed)
         # Env i: make_env seed and action-space seed cfg.seed + i (N = 1: exactly the single env of before).
-        self.envs = make_vector_env(cfg)
+        self.envs = make_vector_env(cfg if self.rank == 0 else cfg.replace(seed=self.seed))
         self.spec = self.envs.spec
         # A separate evaluation env, so evaluations do not perturb the training episode stream.
         self.eval_env, _ = make_env(cfg, seed=cfg.seed + 1_000_003)
@@ -150,8 +172,8 @@ class OnlineTrainer:
         transitions = min(cfg.buffer_size, cfg.steps + 1)
         capacity = transitions + transitions // L + 2 * (L + 1)
         # save_buffer: the buffer's rows live in memory-mapped files of the run folder, written as episodes end.
-        store = self.run_dir / "buffer" if cfg.save_buffer and cfg.save_agent else None
-        self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=cfg.seed,
+        store = self.rank_dir / "buffer" if cfg.save_buffer and cfg.save_agent else None
+        self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=self.seed,
                                    store=store)
         self.step = 0
         self.episodes = 0
@@ -166,7 +188,7 @@ class OnlineTrainer:
         if resuming:
             resume_step, notes = self._restore(self.ckpt_path)
         self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step,
-                             has_success=self.spec.has_success)
+                             has_success=self.spec.has_success, rank=self.rank)
         if resume_step is not None:
             self.logger.info(f"resumed from {self._resumed_from} at agent step {self.step:,} "
                              f"({self.num_updates:,} updates, {self.buffer.num_stored_episodes} stored episodes)")
@@ -179,6 +201,12 @@ class OnlineTrainer:
                 self.logger.info(f"note: the first episodes end after {self.num_envs * L:,} agent steps "
                                  f"({self.num_envs} envs x {L}); updates start then, not at seed_steps="
                                  f"{self.seed_steps:,}")
+        if self.dist is not None:
+            self.logger.info(f"data-parallel: {self.dist.world_size} processes on {self.dist.device.type}, each with "
+                             f"its own {self.num_envs} env(s) and batches of {cfg.batch_size} (global batch "
+                             f"{self.dist.world_size * cfg.batch_size}); rank r seeds seed + "
+                             f"{distributed.RANK_SEED_STRIDE} r")
+            self.agent.enable_distributed(self.dist)  # rank 0's weights everywhere
 
     @property
     def env(self) -> gym.Env:
@@ -209,6 +237,13 @@ class OnlineTrainer:
         """Write the resume checkpoint (the one before is kept as checkpoint.prev.pt). Refused (NonFiniteError)
         when an update since the last check was non-finite: the last good checkpoint stays."""
         self._check_updates(step)
+        if self.rank != 0:  # this rank's own state, without the weights (rank 0's checkpoint has them)
+            ckpt_io.save_rotating({
+                "format": ckpt_io.FORMAT, "version": ckpt_io.VERSION, "rank": self.rank,
+                "trainer": self._trainer_state(step, unstored_steps), "rng": ckpt_io.rng_state(),
+                "buffer": self.buffer.state_dict() if self.cfg.save_buffer else None,
+            }, self.state_path)
+            return
         state = ckpt_io.make_checkpoint(
             self.agent, self._trainer_state(step, unstored_steps), self.buffer if self.cfg.save_buffer else None
         )
@@ -224,6 +259,8 @@ class OnlineTrainer:
         if changes:
             notes.append("note: settings changed since the checkpoint: " + "; ".join(changes))
         self.agent.load_state_dict(ckpt["agent"])
+        if self.rank != 0:
+            ckpt = self._rank_state(ckpt["trainer"], notes)
         t = ckpt["trainer"]
         self.step, self.episodes, self.num_updates = t["step"], t["episodes"], t["num_updates"]
         self.elapsed_before, self.evals = t["elapsed"], list(t["evals"])
@@ -249,13 +286,46 @@ class OnlineTrainer:
         ckpt_io.set_rng_state(ckpt["rng"])
         return self.step, notes
 
+    def _rank_state(self, main: dict, notes: list[str]) -> dict:
+        """Rank r > 0: its own state file (the latest, else the one before) of the step of rank 0's checkpoint
+        (``main``: its trainer state). None of that step (the job was killed between the ranks' writes): this rank
+        continues from rank 0's counters with an empty buffer and fresh episodes."""
+        for path in (self.state_path, ckpt_io.previous_path(self.state_path)):
+            if not path.is_file():
+                continue
+            try:
+                state = ckpt_io.load_file(path)
+            except ckpt_io.CheckpointError as e:
+                notes.append(f"warning: rank {self.rank}: {e}")
+                continue
+            if state.get("trainer", {}).get("step") == main["step"]:
+                return state
+        notes.append(f"warning: rank {self.rank} has no saved state at agent step {main['step']:,} (in "
+                     f"{self.state_path.parent}): it continues from rank 0's counters with an empty replay buffer")
+        trainer = {**main, "episodes": 0, "env_resets": None, "action_rng": None, "unstored_steps": 0}
+        return {"trainer": trainer, "rng": ckpt_io.rng_state(), "buffer": None}
+
     # -- loop ------------------------------------------------------------------------------------------------
     def _elapsed(self) -> float:
         return self.elapsed_before + time.time() - self._t0
 
     def _eval(self, step: int) -> bool:
         """Evaluate at agent step ``step`` and log it; False when a stop cut it short (nothing is recorded then:
-        the resumed run evaluates this step again)."""
+        the resumed run evaluates this step again). Data-parallel: rank 0 evaluates while the others wait for its
+        result, which every rank records (and a stop that cut it short is then agreed by all)."""
+        if self.dist is None:
+            return self._evaluate(step, self.stop)
+        before = len(self.evals)
+        done = self._evaluate(step, self.stop.local()) if self.rank == 0 else None
+        done, row = self.dist.from_main((done, self.evals[-1] if len(self.evals) > before else None), waiting=True)
+        if self.rank != 0 and row is not None:
+            self.evals.append(row)
+        if not done:
+            self.stop.agree()  # rank 0 has a stop pending: now every rank stops
+        return bool(done)
+
+    def _evaluate(self, step: int, stop: StopRequest) -> bool:
+        """:meth:`_eval` in this process (``stop``: what abandons it)."""
         episodes = self.cfg.eval_episodes
         if step >= self.cfg.steps and self.cfg.final_eval_episodes is not None:
             episodes = self.cfg.final_eval_episodes
@@ -272,7 +342,7 @@ class OnlineTrainer:
         # this step again, continues exactly as an uninterrupted one.
         rng = ckpt_io.rng_state()
         metrics = evaluate(self.agent, self.eval_env, episodes, seed=seed, video=video,
-                           task=0 if self.task_ids is not None else None, stop=self.stop, abandon=True)
+                           task=0 if self.task_ids is not None else None, stop=stop, abandon=True)
         self.agent.plan_mean = warm_start
         if metrics.pop("episodes") < episodes:
             ckpt_io.set_rng_state(rng)
@@ -313,7 +383,7 @@ class OnlineTrainer:
 
     def _unstored_steps(self, slots: list[_EnvSlot], step: int) -> int:
         """Agent steps before ``step`` in episodes not (yet) in the buffer: what a checkpoint at ``step`` drops."""
-        return sum((step - s.start) // self.num_envs for s in slots if s.ep) if self.num_envs > 1 else 0
+        return sum((step - s.start) // self.num_envs for s in slots if s.ep) if self._vector_schedule else 0
 
     def _store_episodes(self, step: int, slots: list[_EnvSlot], which: list[int], metrics: MetricSums) -> None:
         """Episodes of envs ``which`` into the buffer, each with its train.csv row (metrics: the updates since the
@@ -339,11 +409,10 @@ class OnlineTrainer:
                 "lr or check the environment's rewards and observations")
 
     def _reset_seeds(self, ended: list[int]) -> list[int | None]:
-        cfg = self.cfg
         if self.env_resets is None:  # resumed from a checkpoint of an earlier version: its seeding
             self.env_resets = [0] * self.num_envs
-            return [cfg.seed + i + self.episodes for i in ended]
-        return [reset_seed(cfg.seed + i, self.env_resets[i]) for i in ended]
+            return [self.seed + i + self.episodes for i in ended]
+        return [reset_seed(self.seed + i, self.env_resets[i]) for i in ended]
 
     def _reset(self, ended: list[int], step: int, slots: list[_EnvSlot], metrics: MetricSums) -> None:
         """Start the next episode of envs ``ended``. A non-finite first observation is an error, or with
@@ -366,13 +435,21 @@ class OnlineTrainer:
             todo = again
         raise NonFiniteError(f"task {self.cfg.task}: 10 resets in a row gave non-finite initial observations")
 
+    def _can_update(self) -> bool:
+        """The buffer can be sampled; data-parallel: every rank's can (they update together)."""
+        if self.dist is None:
+            return self.buffer.can_sample()
+        if not self._all_can_sample:
+            self._all_can_sample = not self.dist.any_rank(not self.buffer.can_sample(), "checking the buffers")
+        return self._all_can_sample
+
     def _run_updates(self, n: int, metrics: MetricSums, slots: list[_EnvSlot]) -> int:
         """Up to ``n`` updates, checking the stop flag between them (a safe point: an update is never half-applied);
         returns how many are still owed. The first always runs, so an agent step with one update (one env after
         the seed phase) stops after its update and the resumed run samples exactly what an uninterrupted one would;
         a stop within a batch of updates (the seed_steps pretraining, N envs) leaves the rest owed."""
         done = 0
-        while done < n and not (done and self.stop):
+        while done < n and not (done and self.stop.agree()):
             metrics.append(self.agent.update(self.buffer.sample()))
             done += 1
         self.num_updates += done
@@ -431,16 +508,16 @@ class OnlineTrainer:
                 if self.pending_updates and not stop:
                     # Owed by the agent step before the stop (e.g. the rest of the seed_steps pretraining updates).
                     self.pending_updates = self._run_updates(self.pending_updates, metrics, slots)
-                while step <= cfg.steps and not stop:
+                while step <= cfg.steps and not stop.agree():  # data-parallel: the ranks agree here
                     ended = [i for i, s in enumerate(slots) if s.done]
-                    if step >= next_eval and (N > 1 or ended):
+                    if step >= next_eval and (self._vector_schedule or ended):
                         if not self._eval(step):
                             break  # stopped during the evaluation: it runs again on resume
                         next_eval = (step // cfg.eval_freq + 1) * cfg.eval_freq
                     finished = [i for i in ended if slots[i].ep and step > slots[i].start]
                     if finished:
                         self._store_episodes(step, slots, finished, metrics)
-                    if finished or N > 1:
+                    if finished or self._vector_schedule:
                         if cfg.save_agent and (step // cfg.steps_per_checkpoint
                                                > last_opportunity // cfg.steps_per_checkpoint):
                             self.save(step, self._unstored_steps(slots, step))
@@ -482,7 +559,7 @@ class OnlineTrainer:
                     # pretraining updates instead. Steps taken before the buffer can sample get none (as the
                     # reference).
                     counted = min(step + N, cfg.steps + 1) - max(step, self.seed_steps)
-                    if counted > 0 and self.buffer.can_sample():
+                    if counted > 0 and self._can_update():
                         pretrain = self.num_updates == 0 and self.seed_steps > 0
                         n = self.seed_steps + counted - 1 if pretrain else counted
                         self.pending_updates = self._run_updates(n, metrics, slots)
@@ -516,8 +593,9 @@ class OnlineTrainer:
         step = min(step, cfg.steps)
         if not interrupted and cfg.save_agent:
             self.save(step, self._unstored_steps(slots, step))
-            ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._trainer_state(step)),
-                                self.run_dir / "models" / "final.pt")
+            if self.rank == 0:
+                ckpt_io.atomic_save(ckpt_io.make_checkpoint(agent, self._trainer_state(step)),
+                                    self.run_dir / "models" / "final.pt")
         self.logger.close()
         self.step = step
         return TrainResult(agent, step, self.num_updates, self.episodes, self.evals,
