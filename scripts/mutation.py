@@ -42,7 +42,9 @@ MODULES: dict[str, list[str]] = {
     "checkpoint": ["tests/test_checkpoint.py", "tests/test_breakage_evaluate.py", "tests/test_mutants_checkpoint.py"],
     "buffer": ["tests/test_buffer.py", "tests/test_mutants_buffer.py"],
     "world_model": ["tests/test_world_model.py", "tests/test_breakage_core.py", "tests/test_uncertainty.py",
-                    "tests/test_mutants_world_model.py"],
+                    "tests/test_agent.py", "tests/test_mutants_world_model.py",
+                    "tests/test_kernels.py::test_fused_next_and_reward_equals_the_two_mlps",
+                    "tests/test_kernels.py::test_fused_model_uses_both_kernels"],
     "agent": ["tests/test_agent.py", "tests/test_breakage_core.py", "tests/test_uncertainty.py",
               "tests/test_checkpoint.py", "tests/test_mutants_agent.py"],
 }
@@ -141,13 +143,19 @@ def main(argv: list[str] | None = None) -> int:
     status = results(work, env)
     killed = [n for n, s in status.items() if s in KILLED]
     equivalent = [n for n, s in status.items() if s not in KILLED and n in equiv]
-    survived = [n for n, s in status.items() if s not in KILLED and n not in equiv]
+    # mutmut forgets the results of every mutant whose function a new or edited test covers; a --survivors run
+    # leaves those "not checked": they are reported apart, not as survivors.
+    unchecked = [n for n, s in status.items() if s == "not checked"]
+    survived = [n for n, s in status.items() if s not in KILLED and n not in equiv and s != "not checked"]
     stale = sorted(n for n in equiv if n.startswith(f"tdmpc2.{module}.") and status.get(n, "killed") in KILLED)
     for name in survived:
         print(f"\n{name} ({status[name]})\n{diff(work, env, name)}")
     for name in stale:
         print(f"\nnote: {name} is listed as equivalent in docs/mutants.md but was "
               f"{status.get(name, 'not generated')}: update the list")
+    if unchecked:
+        print(f"\nnote: {len(unchecked)} mutants were reset by mutmut (new or edited tests cover their functions) "
+              f"and not rerun: run without --survivors to count them")
     total = len(status)
     score = len(killed) / max(total - len(equivalent), 1)
     print(f"\n{module}: {total} mutants, {len(killed)} killed, {len(equivalent)} equivalent, "

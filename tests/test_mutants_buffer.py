@@ -216,3 +216,159 @@ def test_an_in_memory_checkpoint_loads_into_a_store(tmp_path):
     buf.flush()
     assert np.fromfile(store / "row_episode.bin", np.int64).tolist() == [1, 1, 1, 1, 2, 2, 2, 0, 0, 0]
     assert torch.equal(buf.episodes()[1]["obs"], episode(2, 1)["obs"])
+
+
+# -- defaults, seeds and the index of an empty buffer ------------------------------------------------------------
+
+
+def _four_episodes(buf):
+    for i, t in enumerate((3, 6, 9, 4)):
+        buf.add(episode(t, i))
+    return buf
+
+
+def test_defaults_are_trajectory_sampling_with_seed_zero():
+    """The constructor's defaults draw exactly what sampling="trajectory", seed=0 draws, and a seed makes the
+    draws reproducible (two buffers with the same seed, different ones with another seed)."""
+    default = _four_episodes(ReplayBuffer(100, horizon=2, batch_size=64))
+    assert default.sampling == "trajectory"
+    explicit = _four_episodes(ReplayBuffer(100, horizon=2, batch_size=64, sampling="trajectory", seed=0))
+    assert np.array_equal(default.sample_indices(), explicit.sample_indices())
+    a = _four_episodes(ReplayBuffer(100, horizon=2, batch_size=64, seed=3)).sample_indices()
+    b = _four_episodes(ReplayBuffer(100, horizon=2, batch_size=64, seed=3)).sample_indices()
+    c = _four_episodes(ReplayBuffer(100, horizon=2, batch_size=64, seed=4)).sample_indices()
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def _rows_buffer(n, t, **kw):
+    """n episodes of t rows added one by one into exactly n * t rows: the same index as from_episodes builds."""
+    buf = ReplayBuffer(n * t, horizon=2, batch_size=64, **kw)
+    for i in range(n):
+        buf.add({k: v[i] for k, v in dataset(n, t).items()})
+    return buf
+
+
+@pytest.mark.parametrize("kw", [{}, {"sampling": "window", "seed": 5}, {"seed": 9}])
+def test_from_episodes_and_from_storage_pass_sampling_and_seed_on(kw):
+    """from_episodes / from_storage draw the same rows as a buffer filled by add with the same sampling and
+    seed (the defaults included): both index episodes at rows 0, 6 and 12."""
+    ref = _rows_buffer(3, 6, **kw)
+    assert ref._starts.tolist() == [0, 6, 12]
+    eps = ReplayBuffer.from_episodes(dataset(3, 6), 2, 64, **kw)
+    rows = {k: v.reshape(18, *v.shape[2:]) for k, v in dataset(3, 6).items()}
+    sto = ReplayBuffer.from_storage(rows, np.array([0, 6, 12]), np.array([6, 6, 6]), 2, 64, **kw)
+    want = ref.sample_indices()
+    for buf in (eps, sto):
+        assert buf.sampling == kw.get("sampling", "trajectory")
+        assert np.array_equal(buf.sample_indices(), want)
+
+
+def test_the_index_of_an_empty_buffer_is_empty_and_int64():
+    buf = ReplayBuffer(10, horizon=1, batch_size=2)
+    assert buf.dropped_on_load == 0
+    buf.flush()  # an in-memory buffer has no files to flush
+    state = buf.state_dict()
+    assert state["starts"].tolist() == [] and state["lens"].tolist() == [] and state["ids"].tolist() == []
+    assert state["ids"].dtype == np.int64 and state["lens"].dtype == np.int64
+    buf.add(episode(2, 0))
+    buf.add(episode(3, 1))
+    state = buf.state_dict()
+    assert state["ids"].tolist() == [0, 1] and state["ids"].dtype == np.int64
+    assert state["lens"].tolist() == [3, 4] and state["starts"].tolist() == [0, 3]
+    other = ReplayBuffer(10, horizon=1, batch_size=2)
+    other.load_state_dict(state)
+    assert other.dropped_on_load == 0 and len(other) == 7
+
+
+def test_from_storage_keeps_an_int64_copy_of_the_index():
+    """int32 (or list) start/length arrays become int64 copies: the caller's arrays are not aliased."""
+    data = {"obs": torch.arange(10.0).view(10, 1), "action": torch.zeros(10, 1), "reward": torch.zeros(10),
+            "terminated": torch.zeros(10)}
+    starts, lens = np.array([0, 5], dtype=np.int32), np.array([5, 5], dtype=np.int32)
+    buf = ReplayBuffer.from_storage(data, starts, lens, horizon=1, batch_size=2)
+    starts[0] = 3
+    state = buf.state_dict()
+    assert state["starts"].tolist() == [0, 5] and state["starts"].dtype == np.int64
+    assert state["lens"].dtype == np.int64 and state["ids"].dtype == np.int64
+
+
+def test_a_storage_without_episodes_checkpoints_no_rows():
+    data = {"obs": torch.zeros(4, 1), "action": torch.zeros(4, 1), "reward": torch.zeros(4),
+            "terminated": torch.zeros(4)}
+    buf = ReplayBuffer.from_storage(data, np.zeros(0, np.int64), np.zeros(0, np.int64), horizon=1, batch_size=2)
+    state = buf.state_dict()
+    assert {k: len(v) for k, v in state["data"].items()} == {"obs": 0, "action": 0, "reward": 0, "terminated": 0}
+
+
+# -- the store's files ---------------------------------------------------------------------------------------
+
+
+def test_a_store_folder_is_created_with_its_parents_and_store_json_is_indented(tmp_path):
+    store = tmp_path / "run" / "deep" / "buffer"
+    buf = ReplayBuffer(6, horizon=1, batch_size=2, store=store)
+    buf.add(episode(1, 0))
+    text = (store / "store.json").read_text()
+    assert text.startswith('{\n "capacity": 6,\n "fields": {\n  "obs": [\n   "float32",\n   [\n    2\n   ]\n  ],\n')
+    assert text.endswith('  "row_episode": [\n   "int64",\n   []\n  ]\n }\n}\n')
+
+
+def test_a_store_without_store_json_is_refused_by_name(tmp_path):
+    store = tmp_path / "buffer"
+    buf = ReplayBuffer(10, horizon=1, batch_size=4, store=store)
+    buf.add(episode(3, 0))
+    state = buf.state_dict()
+    (store / "store.json").unlink()
+    with pytest.raises(FileNotFoundError) as e:
+        ReplayBuffer(10, 1, 4, store=store).load_state_dict(state)
+    assert str(e.value) == f"the replay buffer store {store} is missing or does not match the checkpoint"
+
+
+def test_a_resume_with_a_smaller_capacity_keeps_the_stores(tmp_path):
+    store = tmp_path / "buffer"
+    buf = ReplayBuffer(12, horizon=1, batch_size=4, store=store)
+    buf.add(episode(3, 0))
+    state = buf.state_dict()
+    resumed = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
+    resumed.load_state_dict(state)
+    assert resumed.capacity == 12 and len(resumed) == 4
+    meta = json.loads((store / "store.json").read_text())
+    assert meta == {"capacity": 12, "fields": {"obs": ["float32", [2]], "action": ["float32", [1]],
+                                               "reward": ["float32", []], "terminated": ["float32", []],
+                                               "row_episode": ["int64", []]}}
+    assert (store / "obs.bin").stat().st_size == 12 * 2 * 4
+
+
+def test_a_pixel_store_resumes_with_its_dtypes_and_grows(tmp_path):
+    """uint8 pixels and int16 task ids keep their dtypes through a resume; the 1-byte pixel file grows to the
+    larger capacity: 16 rows * 3*2*2 bytes."""
+    store = tmp_path / "buffer"
+    ep = episode(3, 0)
+    ep["obs"] = torch.arange(4, dtype=torch.uint8).view(4, 1, 1, 1).expand(4, 3, 2, 2).clone()
+    ep["task"] = torch.full((4,), 2, dtype=torch.int16)
+    buf = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
+    buf.add(ep)
+    state = buf.state_dict()
+    assert state["store"]["obs"] == ("uint8", [3, 2, 2]) and state["store"]["task"] == ("int16", [])
+    resumed = ReplayBuffer(16, horizon=1, batch_size=4, store=store)
+    resumed.load_state_dict(state)
+    assert resumed.capacity == 16 and resumed.dropped_on_load == 0
+    assert (store / "obs.bin").stat().st_size == 16 * 12 and (store / "task.bin").stat().st_size == 16 * 2
+    got = resumed.episodes()[0]
+    assert got["obs"].dtype == torch.uint8 and torch.equal(got["obs"], ep["obs"])
+    assert got["task"].dtype == torch.int16 and got["task"].tolist() == [2] * 4
+
+
+def test_a_store_index_that_lost_every_episode_checkpoints_and_resumes_empty(tmp_path):
+    store = tmp_path / "buffer"
+    buf = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
+    buf.add(episode(3, 0))  # rows 0..3
+    state = buf.state_dict()
+    buf.add(episode(3, 1))  # rows 4..7
+    buf.add(episode(1, 2))  # wraps: rows 0..1 now belong to episode 2
+    buf.flush()
+    first = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
+    first.load_state_dict(state)
+    assert first.dropped_on_load == 1 and first.num_stored_episodes == 0
+    again = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
+    again.load_state_dict(first.state_dict())
+    assert again.dropped_on_load == 0 and again.num_stored_episodes == 0 and len(again) == 0
