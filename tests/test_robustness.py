@@ -531,11 +531,12 @@ def test_evaluate_command_stops_between_episodes(tmp_path, monkeypatch, capsys):
         return env, spec
 
     monkeypatch.setattr(tdmpc2.envs, "make_env", signalling_env)
+    previous = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a background job
     code = main(["evaluate", f"checkpoint={tmp_path / 'models' / 'final.pt'}", "eval_episodes=3", "progress=false"])
     out = capsys.readouterr().out
     assert code == 0 and "stopped (SIGINT) after 1 of 3 episodes" in out
     assert f"{SHORT}: reward" in out and "(1 episodes)" in out
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is previous  # the command's handler is gone again
 
 
 def test_a_signal_while_nothing_to_save_exits_at_once_with_code_0():
