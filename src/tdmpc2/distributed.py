@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import os
 import pickle
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any
 
@@ -47,6 +47,7 @@ from .config import Config, ConfigError
 
 if TYPE_CHECKING:
     from .agent import TDMPC2
+    from .stop import StopRequest
 
 #: Rank r seeds its environments, replay-buffer sampler and torch/NumPy RNGs with ``seed + RANK_SEED_STRIDE * r``
 #: (rank 0: exactly the single-process seeds; env i of rank r: ``seed + RANK_SEED_STRIDE * r + i``).
@@ -186,6 +187,20 @@ class Dist:
         except RuntimeError as e:
             raise self._failed("waiting for rank 0's evaluation" if waiting else "receiving rank 0's state", e) from e
         return obj if self.rank == 0 else pickle.loads(data.numpy().tobytes())
+
+    def evaluate_on_main(self, evaluate: Callable[[StopRequest], bool], evals: list[dict[str, Any]],
+                         stop: StopRequest) -> bool:
+        """A trainer's evaluation in a data-parallel run: rank 0 runs ``evaluate(stop.local())`` (which appends its
+        row to ``evals`` and returns False when a stop cut it short) while the others wait; every rank then records
+        rank 0's row, and a stop that cut the evaluation short is agreed by all ranks."""
+        before = len(evals)
+        done = evaluate(stop.local()) if self.rank == 0 else None
+        done, row = self.from_main((done, evals[-1] if len(evals) > before else None), waiting=True)
+        if self.rank != 0 and row is not None:
+            evals.append(row)
+        if not done:
+            stop.agree()  # rank 0 has a stop pending: now every rank stops
+        return bool(done)
 
     def close(self) -> None:
         """Leave the process group (the end of the run)."""

@@ -290,14 +290,7 @@ class OfflineTrainer:
         Data-parallel: rank 0 evaluates, the others wait for its result and record it too."""
         if self.dist is None:
             return self._evaluate(step, self.stop)
-        before = len(self.evals)
-        done = self._evaluate(step, self.stop.local()) if self.rank == 0 else None
-        done, row = self.dist.from_main((done, self.evals[-1] if len(self.evals) > before else None), waiting=True)
-        if self.rank != 0 and row is not None:
-            self.evals.append(row)
-        if not done:
-            self.stop.agree()  # rank 0 has a stop pending: now every rank stops
-        return bool(done)
+        return self.dist.evaluate_on_main(lambda stop: self._evaluate(step, stop), self.evals, self.stop)
 
     def _evaluate(self, step: int, stop: StopRequest) -> bool:
         if self.cfg.eval_episodes == 0:

@@ -315,14 +315,7 @@ class OnlineTrainer:
         result, which every rank records (and a stop that cut it short is then agreed by all)."""
         if self.dist is None:
             return self._evaluate(step, self.stop)
-        before = len(self.evals)
-        done = self._evaluate(step, self.stop.local()) if self.rank == 0 else None
-        done, row = self.dist.from_main((done, self.evals[-1] if len(self.evals) > before else None), waiting=True)
-        if self.rank != 0 and row is not None:
-            self.evals.append(row)
-        if not done:
-            self.stop.agree()  # rank 0 has a stop pending: now every rank stops
-        return bool(done)
+        return self.dist.evaluate_on_main(lambda stop: self._evaluate(step, stop), self.evals, self.stop)
 
     def _evaluate(self, step: int, stop: StopRequest) -> bool:
         """:meth:`_eval` in this process (``stop``: what abandons it)."""
