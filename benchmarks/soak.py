@@ -9,6 +9,12 @@ the process with exit code 0 (a checkpoint at the next safe point); SIGKILL lose
 checkpoint. At the end the script checks that every eval_freq multiple was evaluated exactly once, that the final
 checkpoint has ``steps`` updates, and that no temporary files are left, and prints the final return (inside
 ``--reference LO HI``, the spread of uninterrupted runs, if given). A JSON summary goes to ``<work>/soak.json``.
+
+When an interrupt comes is drawn per interrupt. A fraction ``--early`` of them counts its wait from the start of the
+process, so it lands while the run imports, loads its checkpoint, compiles or evaluates at its first step. The others
+count their wait from the run's first progress line (printed once the training loop has run for 60 s), so each of
+them lets the run make progress whatever the load of the machine: a schedule in plain seconds from the start lands
+every interrupt in start-up on a busy machine, and the run then never finishes.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -41,6 +48,8 @@ def main() -> None:
     p.add_argument("--interrupts", type=int, default=20)
     p.add_argument("--min-wait", type=float, default=20.0, help="seconds before an interrupt, at least")
     p.add_argument("--max-wait", type=float, default=240.0, help="seconds before an interrupt, at most")
+    p.add_argument("--early", type=float, default=0.25, help="fraction of interrupts timed from the process start "
+                   "(the others from the run's first progress line, so that the run moves on between them)")
     p.add_argument("--grace", type=float, default=300.0, help="seconds a SIGINT/SIGTERM'd run may take to stop")
     p.add_argument("--seed", type=int, default=0, help="seed of the interrupt schedule")
     p.add_argument("--reference", type=float, nargs=2, metavar=("LO", "HI"))
@@ -59,30 +68,54 @@ def main() -> None:
         if final.is_file():
             break  # the run ended before all interrupts were sent
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        started = time.time()
         wait = rng.uniform(args.min_wait, args.max_wait)
         name = rng.choice(list(SIGNALS))
+        early = rng.random() < args.early
+        # The child's stderr is read all along (a full pipe would block it); the first progress line ("step ...")
+        # says the training loop has run for a while.
+        lines: list[str] = []
+        loop_started = threading.Event()
+
+        def read(stream=proc.stderr, lines=lines, loop_started=loop_started) -> None:
+            for line in stream:
+                lines.append(line)
+                if line.startswith("step "):
+                    loop_started.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        if not early:
+            while not loop_started.wait(timeout=1.0) and proc.poll() is None:
+                pass
         try:
             proc.wait(timeout=wait)
-            log.append({"interrupt": k, "signal": None, "returncode": proc.returncode, "after_s": wait})
+            reader.join()
+            log.append({"interrupt": k, "signal": None, "returncode": proc.returncode, "after_s": wait,
+                        "early": early})
             continue
         except subprocess.TimeoutExpired:
             pass
         proc.send_signal(SIGNALS[name])
         t0 = time.time()
         try:
-            _, err = proc.communicate(timeout=args.grace)
+            proc.wait(timeout=args.grace)
         except subprocess.TimeoutExpired:
             proc.kill()
-            _, err = proc.communicate()
+            proc.wait()
             problems.append(f"interrupt {k}: {name} did not stop the run within {args.grace:.0f} s")
+        reader.join()
+        err = "".join(lines)
         rc = proc.returncode
         # 130 / -15: the signal came while Python was still importing, before the run handles signals (nothing
         # to lose then); any other non-zero code is a failure.
         if name != "SIGKILL" and rc not in (0, 130, -signal.SIGTERM):
             problems.append(f"interrupt {k}: {name} ended with exit code {rc}: {err[-500:]}")
-        log.append({"interrupt": k, "signal": name, "returncode": rc, "after_s": wait,
+        log.append({"interrupt": k, "signal": name, "returncode": rc, "after_s": t0 - started, "early": early,
                     "stop_s": time.time() - t0})
-        print(f"interrupt {k + 1}/{args.interrupts}: {name} after {wait:.0f} s -> exit {rc}", flush=True)
+        when = "from the start" if early else "after the first progress line"
+        print(f"interrupt {k + 1}/{args.interrupts}: {name} {wait:.0f} s {when} ({t0 - started:.0f} s in all) -> "
+              f"exit {rc} after {time.time() - t0:.0f} s", flush=True)
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         problems.append(f"the last run failed ({done.returncode}): {done.stderr[-1000:]}")

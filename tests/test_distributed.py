@@ -339,7 +339,7 @@ def test_a_rank_that_dies_or_hangs_ends_the_job_with_an_error(tmp_path, how):
 
 @pytest.mark.slow
 def test_offline_training_on_two_ranks_evaluates_on_rank_0_and_saves_once(tmp_path):
-    """2 ranks on one dataset: rank 0 evaluates at iterations 0 and 10 (rank 1 waits) and writes the logs and
+    """2 ranks on one dataset: rank 0 evaluates at iterations 0, 10 and 20 (rank 1 waits) and writes the logs and
     checkpoints; the updates changed the weights between the checkpoints."""
     from .test_multitask import _write_dataset
 
@@ -353,7 +353,7 @@ def test_offline_training_on_two_ranks_evaluates_on_rank_0_and_saves_once(tmp_pa
     done = subprocess.run(cmd, env=_env(), cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "global batch 16" in done.stdout and done.stdout.count("done: 20 updates") == 1
-    assert [int(r["iteration"]) for r in _rows(work / "eval.csv")] == [0, 10]
+    assert [int(r["iteration"]) for r in _rows(work / "eval.csv")] == [0, 10, 20]
     assert [int(r["iteration"]) for r in _rows(work / "train.csv")] == [10, 20]
     final, mid = (ckpt_io.load_file(work / "models" / name) for name in ("final.pt", "10.pt"))
     assert final["trainer"]["num_updates"] == 20 and not (work / "rank1").exists()

@@ -124,7 +124,8 @@ def test_offline_training_updates_weights_logs_and_evaluates(dataset, tmp_path, 
     assert any(k.startswith("encoder") for k in changed) and any(k.startswith("pi_net") for k in changed)
     assert any(k.startswith("task_emb") for k in changed)
     rows = (tmp_path / "eval.csv").read_text().splitlines()
-    assert rows[0].startswith("iteration,normalized_score,episode_reward+cartpole-balance") and len(rows) == 3
+    assert rows[0].startswith("iteration,normalized_score,episode_reward+cartpole-balance")
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "10", "20"]  # the final model is evaluated too
     assert (tmp_path / "models" / "10.pt").is_file() and (tmp_path / "models" / "final.pt").is_file()
     assert len((tmp_path / "train.csv").read_text().splitlines()) == 3  # header + a row per 10 updates
 
@@ -145,7 +146,7 @@ def test_offline_run_resumes_from_its_checkpoint(dataset, tmp_path):
     result = trainer.train()
     assert result.step == 20
     iters = [line.split(",")[0] for line in (tmp_path / "eval.csv").read_text().splitlines()[1:]]
-    assert iters == ["0", "10"]  # no evaluation repeated after the resume
+    assert iters == ["0", "10", "20"]  # no evaluation repeated after the resume; the final one at 20
     train_iters = [line.split(",")[0] for line in (tmp_path / "train.csv").read_text().splitlines()[1:]]
     assert train_iters == ["10", "20"]
 

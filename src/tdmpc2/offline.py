@@ -167,7 +167,8 @@ def eval_task_ids(cfg: Config, tasks: tuple[str, ...]) -> list[int] | None:
 
 class OfflineTrainer:
     """Multitask offline RL: ``steps`` updates on batches of the dataset, evaluating every ``eval_freq`` updates
-    (update 0 included) on every task of the set, or on those of ``eval_tasks``, with ``eval_episodes`` episodes each.
+    (update 0 included, and the final model when ``steps`` is a multiple of ``eval_freq``) on every task of the set,
+    or on those of ``eval_tasks``, with ``eval_episodes`` episodes each.
 
     Logs ``eval.csv`` (iteration, normalized score, per-task reward and success) and ``train.csv`` (mean update
     metrics every ``eval_freq`` updates, at most every 1,000); checkpoints ``models/<iteration>.pt`` at every
@@ -343,6 +344,11 @@ class OfflineTrainer:
                         self._check_updates(step)
                         self._log("train", row, step)
                     self.logger.progress(step)
+                # The final model is evaluated too (the reference's loop stops before it): a stop during this
+                # evaluation saves below, and the evaluation runs again on resume.
+                if (not stop and step >= cfg.steps and step % cfg.eval_freq == 0
+                        and not any(e["iteration"] == step for e in self.evals)):
+                    self._eval(step)
                 if stop:
                     # A safe point: the update or evaluation episode in progress has completed.
                     if cfg.save_agent:
