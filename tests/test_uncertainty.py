@@ -1,6 +1,7 @@
 """Test-time regularization (paper appendix "Test-Time Regularization for Offline RL"): the uncertainty penalty
 u = c * |avg q| * std q of the Q-ensemble, subtracted from MPPI's objective at every planning step."""
 
+import dataclasses
 import itertools
 import math
 
@@ -222,5 +223,10 @@ def test_config_keys():
     assert parse_overrides(["uncertainty_coef=0.01"]).uncertainty_coef == 0.01
     with pytest.raises(ConfigError):
         parse_overrides(["uncertainty_coef=-0.1"])
-    with pytest.raises(ValueError, match="num_q"):
-        MPPI(parse_overrides(["uncertainty_coef=0.01", "num_q=1"]), 1)
+    with pytest.raises(ConfigError, match="num_q=1 must be >= 2"):  # the config refuses one Q-function
+        parse_overrides(["uncertainty_coef=0.01", "num_q=1"])
+    # The planner's own check, for a config built without validation (dataclasses.replace skips it).
+    one_q = dataclasses.replace(parse_overrides(["uncertainty_coef=0.01"]), num_q=1)
+    with pytest.raises(ValueError, match=r"spread of at least 2 Q-functions \(num_q >= 2\)"):
+        MPPI(one_q, 1)
+    MPPI(dataclasses.replace(one_q, uncertainty_coef=0.0), 1)  # without the penalty one Q-function is no error
