@@ -9,6 +9,9 @@ the process with exit code 0 (a checkpoint at the next safe point); SIGKILL lose
 checkpoint. At the end the script checks that every eval_freq multiple was evaluated exactly once, that the final
 checkpoint has ``steps`` updates, and that no temporary files are left, and prints the final return (inside
 ``--reference LO HI``, the spread of uninterrupted runs, if given). A JSON summary goes to ``<work>/soak.json``.
+Each interrupt is also appended to ``<work>/interrupts.jsonl`` as it happens, and the script itself resumes: run
+again on the same ``--work`` (with other waits if you like) it counts the interrupts recorded there and sends the
+rest, and the summary covers them all.
 
 When an interrupt comes is drawn per interrupt. A fraction ``--early`` of them counts its wait from the start of the
 process, so it lands while the run imports, loads its checkpoint, compiles or evaluates at its first step. The others
@@ -60,11 +63,19 @@ def main() -> None:
     args = p.parse_args()
     overrides = args.overrides or DEFAULT
     cmd = [sys.executable, "-m", "tdmpc2", "train", *overrides, f"work_dir={args.work}", "resume=true"]
-    rng = random.Random(args.seed)
-    log: list[dict] = []
-    problems: list[str] = []
+    journal = args.work / "interrupts.jsonl"
+    log: list[dict] = [json.loads(line) for line in journal.read_text().splitlines()] if journal.is_file() else []
+    problems: list[str] = [f"interrupt {e['interrupt']}: {e['problem']}" for e in log if e.get("problem")]
+    args.work.mkdir(parents=True, exist_ok=True)
+    rng = random.Random(args.seed * 1000 + len(log))  # a resumed soak draws a new schedule
+
+    def record(entry: dict) -> None:
+        log.append(entry)
+        with open(journal, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+
     final = args.work / "models" / "final.pt"
-    for k in range(args.interrupts):
+    for k in range(len(log), args.interrupts):
         if final.is_file():
             break  # the run ended before all interrupts were sent
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -91,28 +102,31 @@ def main() -> None:
         try:
             proc.wait(timeout=wait)
             reader.join()
-            log.append({"interrupt": k, "signal": None, "returncode": proc.returncode, "after_s": wait,
-                        "early": early})
+            record({"interrupt": k, "signal": None, "returncode": proc.returncode, "after_s": wait,
+                    "early": early})
             continue
         except subprocess.TimeoutExpired:
             pass
         proc.send_signal(SIGNALS[name])
         t0 = time.time()
+        problem = None
         try:
             proc.wait(timeout=args.grace)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-            problems.append(f"interrupt {k}: {name} did not stop the run within {args.grace:.0f} s")
+            problem = f"{name} did not stop the run within {args.grace:.0f} s"
         reader.join()
         err = "".join(lines)
         rc = proc.returncode
         # 130 / -15: the signal came while Python was still importing, before the run handles signals (nothing
         # to lose then); any other non-zero code is a failure.
-        if name != "SIGKILL" and rc not in (0, 130, -signal.SIGTERM):
-            problems.append(f"interrupt {k}: {name} ended with exit code {rc}: {err[-500:]}")
-        log.append({"interrupt": k, "signal": name, "returncode": rc, "after_s": t0 - started, "early": early,
-                    "stop_s": time.time() - t0})
+        if problem is None and name != "SIGKILL" and rc not in (0, 130, -signal.SIGTERM):
+            problem = f"{name} ended with exit code {rc}: {err[-500:]}"
+        if problem:
+            problems.append(f"interrupt {k}: {problem}")
+        record({"interrupt": k, "signal": name, "returncode": rc, "after_s": t0 - started, "early": early,
+                "wait_s": wait, "stop_s": time.time() - t0, "problem": problem})
         when = "from the start" if early else "after the first progress line"
         print(f"interrupt {k + 1}/{args.interrupts}: {name} {wait:.0f} s {when} ({t0 - started:.0f} s in all) -> "
               f"exit {rc} after {time.time() - t0:.0f} s", flush=True)
