@@ -205,6 +205,32 @@ def test_stop_during_evaluation_redoes_it_on_resume(tmp_path):
     assert ev_a == ev_b
 
 
+def test_an_evaluation_row_of_a_lost_process_is_not_kept_twice(tmp_path):
+    """A stop at agent step 120 checkpoints before the evaluation due there; a process that resumed, evaluated at
+    120 and was killed before its next checkpoint left that row in eval.csv. The next resume drops it (the
+    checkpoint does not record it) and evaluates 120 once: one row per evaluation."""
+    trainer = trainer_for(tmp_path)
+    calls = [0]
+    step = trainer.eval_env.step
+
+    def eval_step(action):
+        calls[0] += 1
+        if calls[0] == 40 + 5:  # the evaluation due at 100, run at the episode boundary at 120
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(action)
+
+    trainer.eval_env.step = eval_step
+    assert trainer.train().interrupted
+    assert ckpt_io.load_file(tmp_path / "models" / "checkpoint.pt")["trainer"]["step"] == 120
+    lost = dict(rows(tmp_path / "eval.csv")[0], step="240", agent_step="120", episode_reward="-12345")
+    with open(tmp_path / "eval.csv", "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(lost)).writerow(lost)
+    trainer_for(tmp_path, "resume=true").train()
+    evals = rows(tmp_path / "eval.csv")
+    assert [int(r["agent_step"]) for r in evals] == [0, 120, 200]
+    assert "-12345" not in [r["episode_reward"] for r in evals]
+
+
 def test_second_signal_stops_at_once_without_saving(tmp_path):
     """Two SIGINTs inside one update: KeyboardInterrupt at once, nothing written at that moment (the last
     periodic checkpoint, at agent step 80, stays)."""

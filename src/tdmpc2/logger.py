@@ -116,7 +116,7 @@ class Logger:
 
     def __init__(self, cfg: Config, run_dir: Path, total_steps: int, action_repeat: int,
                  resume_step: int | None = None, unit: str = "agent steps", has_success: bool = True,
-                 rank: int = 0) -> None:
+                 rank: int = 0, eval_resume_step: int | None = None) -> None:
         self.rank = rank
         if rank != 0:
             cfg = cfg.replace(save_csv=False, tensorboard=False, enable_wandb=False, progress=False)
@@ -131,9 +131,14 @@ class Logger:
         self.action_repeat = action_repeat
         self.eval_log = CSVLog(run_dir / "eval.csv", list(EVAL_FIELDS)) if cfg.save_csv else None
         self.train_log = CSVLog(run_dir / "train.csv") if cfg.save_csv else None
-        for log in (self.eval_log, self.train_log):
-            if log is not None:
-                log.truncate_after(resume_step)  # a fresh run (None) starts empty files
+        # A fresh run (None) starts empty files; a resumed one drops the rows a killed process wrote after the
+        # checkpoint. The evaluation rows kept are those the checkpoint records (``eval_resume_step``: its last
+        # evaluated step): an evaluation at the checkpoint's own step runs after the checkpoint (a stop there
+        # checkpoints first), so a row at that step may be from a lost process and is written again.
+        if self.eval_log is not None:
+            self.eval_log.truncate_after(resume_step if eval_resume_step is None else eval_resume_step)
+        if self.train_log is not None:
+            self.train_log.truncate_after(resume_step)
         if rank == 0:
             atomic_write_text(json.dumps(cfg.to_dict(), indent=2, default=str) + "\n", run_dir / "config.json")
         self._tb = None

@@ -229,8 +229,12 @@ class OfflineTrainer:
             for name in ("eval", "train"):
                 self.csv[name] = CSVLog(self.run_dir / f"{name}.csv", key="iteration")
                 # A fresh run starts empty files; a resumed one drops the rows written after its checkpoint (a
-                # killed run), which are produced again.
-                self.csv[name].truncate_after(self.step if resumed else None)
+                # killed run), which are produced again. Evaluation rows: those the checkpoint records (an
+                # evaluation at the checkpoint's own iteration runs after it).
+                keep = self.step
+                if name == "eval":
+                    keep = max((e["iteration"] for e in self.evals), default=-1)
+                self.csv[name].truncate_after(keep if resumed else None)
         self.logger.info(f"{cfg.task}: {self.buffer.num_stored_episodes:,} dataset rows, {len(self.buffer):,} "
                          f"transitions, {describe_source(cfg.data_dir)}; batch_size={cfg.batch_size}"
                          + (f"; resumed at update {self.step:,}" if resumed else ""))

@@ -187,8 +187,9 @@ class OnlineTrainer:
         notes: list[str] = []  # said once the logger exists
         if resuming:
             resume_step, notes = self._restore(self.ckpt_path)
+        last_eval = max((e["agent_step"] for e in self.evals), default=-1) if resume_step is not None else None
         self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step,
-                             has_success=self.spec.has_success, rank=self.rank)
+                             has_success=self.spec.has_success, rank=self.rank, eval_resume_step=last_eval)
         if resume_step is not None:
             self.logger.info(f"resumed from {self._resumed_from} at agent step {self.step:,} "
                              f"({self.num_updates:,} updates, {self.buffer.num_stored_episodes} stored episodes)")
