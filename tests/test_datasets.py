@@ -220,14 +220,23 @@ def test_info_and_training_name_a_nan_by_file_key_row_and_step(exported, tmp_pat
     assert expected in str(e.value) and not (tmp_path / "models").exists()
 
 
-def test_info_finds_padding_boundary_and_size_errors(exported, tmp_path, capsys):
+def test_info_warns_of_padding_and_finds_boundary_and_size_errors(exported, tmp_path, capsys):
     bad = _broken(exported, tmp_path)
     _poke(bad / "action.bin", 3, 0.5, "float32", per_row=6, col=2)  # cartpole has 1 action dim
+    padding = (f"{bad}, key 'action', row 0 step 3: non-zero value 0.5 in padded dim 2: cartpole-swingup has 1 "
+               "action dims")
+    # non-zero padding is a warning: the data stays usable (the reference trains on such values as they are)
+    assert main(["dataset", "info", str(bad), "progress=false"]) == 0
+    out = capsys.readouterr().out
+    assert "check: ok" in out and "warning: 1 finding(s) that do not stop training" in out and padding in out
+    cfg = parse_overrides(tiny_overrides(task="mt30", data_dir=bad, batch_size=4))
+    spec = make_env(cfg)[1]
+    assert D.load_buffer(cfg, spec).num_episodes == 2  # from check.json, which keeps the warning to repeat it
+    assert padding in capsys.readouterr().err
     _poke(bad / "row_episode.bin", 10, 2, "int64")  # row 10 claims to be in episode 2
     assert main(["dataset", "info", str(bad), "progress=false"]) == 1
     out = capsys.readouterr().out
-    assert f"{bad}, key 'action', row 0 step 3: non-zero value 0.5 in padded dim 2: cartpole-swingup has 1 " \
-           "action dims" in out
+    assert padding in out and "check: 1 problem(s)" in out
     assert f"{bad}, key 'row_episode', row 0 step 10: the episode id does not match" in out
     with open(bad / "reward.bin", "r+b") as f:
         f.truncate(100)
@@ -251,6 +260,22 @@ def test_info_checks_chunks_task_ids_and_shapes(tmp_path, capsys):
     torch.save({**chunk, "obs": torch.zeros(2, 501, 39)}, f)
     assert main(["dataset", "info", str(f), "task=mt30", "progress=false"]) == 1
     assert "key 'obs': shape (2, 501, 39), expected (2, 501, 24)" in capsys.readouterr().out
+
+
+def test_released_chunks_with_non_zero_padding_load_with_a_warning(tmp_path, capsys):
+    chunk = _chunk([CARTPOLE, 6], seed=0)
+    chunk["obs"][0, 9, 7] = 0.25  # cartpole-swingup has 5 obs dims
+    _save(chunk, tmp_path / "chunk_0.pt")
+    assert main(["dataset", "info", str(tmp_path), "progress=false"]) == 0
+    out = capsys.readouterr().out
+    f = tmp_path / "chunk_0.pt"
+    warned = f"{f}, key 'obs', row 0 step 9: non-zero value 0.25 in padded dim 7: cartpole-swingup has 5 obs dims"
+    assert "check: ok" in out and warned in out
+    cfg = parse_overrides(tiny_overrides(task="mt30", data_dir=tmp_path, batch_size=4))
+    buf = load_dataset(cfg, make_env(cfg)[1])
+    assert buf.num_episodes == 2 and warned in capsys.readouterr().err
+    # the values are used as they are, as the reference does
+    assert float(buf._data["obs"][9, 7]) == 0.25
 
 
 def test_export_errors_say_what_is_wrong(online_run, tmp_path):

@@ -143,3 +143,45 @@ def test_trainer_tells_the_logger_whether_the_domain_reports_success(video_run, 
     cfg = parse_overrides([*tiny_overrides(), "task=cartpole-balance", "steps=10", "eval_freq=1000",
                            f"work_dir={video_run / 'unused'}"])
     assert OnlineTrainer(cfg).logger.has_success is False
+
+
+class _FakeRun:
+    def __init__(self) -> None:
+        self.logged: list[tuple[dict, int]] = []
+        self.finished = False
+
+    def log(self, metrics: dict, step: int) -> None:
+        self.logged.append((metrics, step))
+
+    def finish(self) -> None:
+        self.finished = True
+
+
+@pytest.mark.parametrize("task", ["cartpole-swingup", "set:cartpole-swingup,reacher-easy",
+                                  "set:" + ",".join(["cartpole-swingup", "cartpole-balance", "reacher-easy",
+                                                     "reacher-hard", "finger-spin", "cup-catch", "walker-run"])])
+def test_wandb_names_stay_within_its_limits(task, tmp_path, monkeypatch):
+    """W&B refuses tags over 64 characters: a listed task set is named by its short folder name."""
+    import sys
+    import types
+
+    calls: list[dict] = []
+    run = _FakeRun()
+
+    def init(**kwargs):
+        calls.append(kwargs)
+        return run
+
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=init))
+    cfg = parse_overrides([f"task={task}", "save_csv=false", "progress=false", "wandb_project=p", "seed=3"])
+    log = Logger(cfg, tmp_path, total_steps=100, action_repeat=2)
+    log.log("train", {"loss": 1.5}, 7)
+    log.close()
+    (kw,) = calls
+    assert all(len(t) <= 64 for t in kw["tags"]) and len(kw["group"]) <= 128
+    assert kw["tags"][1:] == ["default", "seed:3"] and kw["group"].endswith("-default")
+    if task.startswith("set:"):
+        assert ":" not in kw["group"] and kw["config"]["task"] == task  # the full list stays in the config
+    else:
+        assert kw["group"] == "cartpole-swingup-default" and kw["tags"][0] == task
+    assert run.logged == [({"train/loss": 1.5}, 7)] and run.finished

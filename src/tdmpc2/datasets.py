@@ -167,6 +167,11 @@ class DatasetCheck:
     action, reward and terminated after step 0, whose values are dummies), terminated in {0, 1}, and zeros in the
     padded dims beyond each task's own obs and action dims. Problems are kept per (file, key, kind) with the first
     place they occur and a count.
+
+    Non-zero padding is a *warning*, not a problem: the reference trains on a dataset's values as they are, and so
+    does this package (the released chunks were not inspected, and a task whose obs dim differs from our table would
+    otherwise make a whole released set unloadable). The envs and the planner pad with zeros, so such values are
+    seen in training only.
     """
 
     def __init__(self, facts: SetFacts) -> None:
@@ -179,33 +184,42 @@ class DatasetCheck:
         self.lengths: dict[int, int] = {}  # rows per episode -> number of episodes (few distinct values)
         self.dtypes: dict[str, str] = {}
         self._problems: dict[tuple[str, str, str], Problem] = {}
+        self._warnings: dict[tuple[str, str, str], Problem] = {}
 
     @property
     def problems(self) -> list[Problem]:
         return list(self._problems.values())
 
     @property
+    def warnings(self) -> list[Problem]:
+        """Findings that do not stop training (non-zero padding)."""
+        return list(self._warnings.values())
+
+    @property
     def ok(self) -> bool:
         return not self._problems
 
     def add(self, file: str, key: str, kind: str, what: str, row: int | None = None, step: int | None = None,
-            count: int = 1) -> None:
-        """Record a problem (kind: a fixed label, so that later blocks add to the count of the first)."""
-        p = self._problems.get((file, key, kind))
+            count: int = 1, warn: bool = False) -> None:
+        """Record a problem, or with ``warn`` a warning (kind: a fixed label, so that later blocks add to the count
+        of the first)."""
+        found = self._warnings if warn else self._problems
+        p = found.get((file, key, kind))
         if p is None:
-            self._problems[(file, key, kind)] = Problem(file, key, row, step, what, count)
+            found[(file, key, kind)] = Problem(file, key, row, step, what, count)
         else:
             p.count += count
 
     def _flag(self, file: str, key: str, kind: str, bad: np.ndarray, ep: np.ndarray, starts: np.ndarray,
-              first_row: int, what: str) -> int | None:
-        """Record rows ``bad`` (bool (R,)) as one problem at the first of them; returns that row (None: none)."""
+              first_row: int, what: str, warn: bool = False) -> int | None:
+        """Record rows ``bad`` (bool (R,)) as one problem (or warning) at the first of them; returns that row
+        (None: none)."""
         hits = np.flatnonzero(bad)
         if len(hits) == 0:
             return None
         r = int(hits[0])
         e = int(ep[r])
-        self.add(file, key, kind, what, first_row + e, r - int(starts[e]), len(hits))
+        self.add(file, key, kind, what, first_row + e, r - int(starts[e]), len(hits), warn)
         return r
 
     def block(self, file: str, data: Mapping[str, np.ndarray], lens: np.ndarray, first_row: int = 0) -> bool:
@@ -280,15 +294,16 @@ class DatasetCheck:
             v = _float_view(data["terminated"])
             self._flag(file, "terminated", "binary", later & (v != 0) & (v != 1) & np.isfinite(v), ep, starts,
                        first_row, "terminated is not 0 or 1")
-        # Padding: dims beyond the task's own are zero (NaN counts as non-zero), as the envs and models pad them.
+        # Padding: dims beyond the task's own are zero (NaN counts as non-zero), as the envs and models pad them;
+        # anything else is a warning (see the class docstring).
         for k, own_dims, rows in (("obs", f.obs_dims, np.ones(n_rows, bool)), ("action", f.action_dims, later)):
             v = _float_view(data[k])
             own = own_dims[tc][ep]
             beyond = np.arange(v.shape[1])[None, :] >= own[:, None]
             bad = ((v != 0) & beyond).any(axis=1) & rows & valid[ep]
-            r = self._flag(file, k, "padding", bad, ep, starts, first_row, "")
+            r = self._flag(file, k, "padding", bad, ep, starts, first_row, "", warn=True)
             if r is not None:
-                p = self._problems[(file, k, "padding")]
+                p = self._warnings[(file, k, "padding")]
                 if not p.what:
                     dim = int(np.flatnonzero((v[r] != 0) & beyond[r])[0])
                     p.what = (f"non-zero value {float(v[r, dim]):g} in padded dim {dim}: {f.tasks[tc[ep[r]]]} "
@@ -324,10 +339,22 @@ class DatasetCheck:
             lines.append(textwrap.fill(f"tasks without data ({len(absent)}): {', '.join(absent)}", 118,
                                        subsequent_indent="  "))
         if self.ok:
-            lines.append("check: ok (shapes, dtypes, task ids, row boundaries, finite values, zero padding)")
+            lines.append("check: ok (shapes, dtypes, task ids, row boundaries, finite values"
+                         + (")" if self._warnings else ", zero padding)"))
         else:
             lines.append(f"check: {len(self._problems)} problem(s)")
             lines += [f"  - {p}" for p in self.problems[:MAX_SHOWN]]
+        if self._warnings:
+            lines.append(self.warning_text())
+        return "\n".join(lines)
+
+    def warning_text(self) -> str:
+        """The warnings as lines for the console ('' when none)."""
+        if not self._warnings:
+            return ""
+        lines = [f"warning: {len(self._warnings)} finding(s) that do not stop training (training uses the values "
+                 "as they are, as the reference does; the environments pad with zeros):"]
+        lines += [f"  - {p}" for p in self.warnings[:MAX_SHOWN]]
         return "\n".join(lines)
 
 
@@ -619,7 +646,7 @@ def _file_stamps(path: Path) -> dict[str, list[int]]:
 def _write_stamp(path: Path, check: DatasetCheck) -> None:
     """check.json: the passed check and the files it covered (a read-only dataset simply keeps none)."""
     stamp = {"version": DATASET_VERSION, "ok": True, "rows": check.rows, "episodes": check.episodes,
-             "files": _file_stamps(path)}
+             "warnings": check.warning_text(), "files": _file_stamps(path)}
     try:
         (path / CHECK_FILE).write_text(json.dumps(stamp, indent=1) + "\n")
     except OSError:
@@ -650,7 +677,15 @@ def load_buffer(cfg: Config, spec: EnvSpec, max_rows: int | None = None) -> Repl
         raise DatasetError(f"{ds.path}: obs/action dims {ds.facts.obs_dim}/{ds.facts.action_dim}, the environment "
                            f"of {cfg.task} has {spec.obs_shape[0]}/{spec.action_dim}")
     if not check_is_current(ds.path):
-        check_dataset(ds, progress=cfg.progress).raise_if_bad(str(ds.path))
+        check = check_dataset(ds, progress=cfg.progress)
+        check.raise_if_bad(str(ds.path))
+        warned = check.warning_text()
+    else:
+        warned = json.loads((ds.path / CHECK_FILE).read_text()).get("warnings", "")
+    if warned:
+        from .logger import note_once
+
+        note_once(f"dataset-warnings:{ds.path}", f"{ds.path}: {warned}")
     n_ep = len(ds.index) if max_rows is None else min(len(ds.index), max_rows)
     if n_ep < 1:
         raise DatasetError(f"{ds.path}: max_rows={max_rows} leaves no dataset rows to train on")

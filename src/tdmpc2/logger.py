@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .checkpoint import atomic_write_text
+from .tasks import is_custom_set, set_slug
 
 if TYPE_CHECKING:
     from .config import Config
@@ -107,6 +108,16 @@ class CSVLog:
         atomic_write_text(buf.getvalue(), self.path)
 
 
+def wandb_names(cfg: Config) -> dict[str, Any]:
+    """W&B ``group`` and ``tags`` of a run: ``<task>-<exp_name>`` and [task, exp_name, seed:<seed>], as the
+    reference names them. A task set of your own is named by its short folder name (``set-a+b``, or
+    ``set-<N>tasks-<hash>`` for long lists; the full list is in the run's config): W&B refuses tags over 64
+    characters and groups over 128, which a listed set passes quickly."""
+    task = set_slug(cfg.task) if is_custom_set(cfg.task) else cfg.task
+    return {"group": f"{task}-{cfg.exp_name}"[:128],
+            "tags": [t[:64] for t in (task, cfg.exp_name, f"seed:{cfg.seed}")]}
+
+
 class Logger:
     """Writes ``eval.csv`` (``step`` = environment frames, as in the published results), ``train.csv`` (every
     loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B.
@@ -160,8 +171,7 @@ class Logger:
                 os.environ["WANDB_SILENT"] = "true"
             self._wandb = wandb.init(
                 project=cfg.wandb_project, entity=cfg.wandb_entity, name=str(cfg.seed), dir=str(run_dir),
-                group=f"{cfg.task}-{cfg.exp_name}", tags=[cfg.task, cfg.exp_name, f"seed:{cfg.seed}"],
-                config=cfg.to_dict(), resume="allow",
+                config=cfg.to_dict(), resume="allow", **wandb_names(cfg),
             )
         self._start = time.time()
         self._last_progress = 0.0

@@ -29,7 +29,7 @@ from .datasets import describe_source
 from .envs import MissingExtraError, make_env
 from .envs.multitask import MultitaskEnv
 from .evaluation import evaluate_tasks, normalized_score
-from .logger import CountProgress, CSVLog, Logger
+from .logger import CountProgress, CSVLog, Logger, note_once
 from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, set_seed
 from .stop import StopRequest
 
@@ -135,6 +135,8 @@ def load_dataset(cfg: Config, spec, max_rows: int | None = None) -> ReplayBuffer
         check = D.DatasetCheck(facts)
         D.check_chunk(f, chunk, facts, check)
         check.raise_if_bad(f)
+        if check.warnings:  # once per dataset, from the first chunk that has any
+            note_once(f"dataset-warnings:{data_dir}", f"{f}: {check.warning_text()}")
         # Floating data keeps its stored precision (the buffer returns float32 batches): float16 chunks of mt80
         # stay half the size of a float32 copy in memory.
         parts["obs"].append(_floating(chunk["obs"]))
@@ -290,6 +292,11 @@ class OfflineTrainer:
             self.csv[name].append(row)
         self.logger.log("pretrain" if name == "eval" else name, row, step)
 
+    def _eval_due(self, step: int) -> bool:
+        """Whether the model after ``step`` updates is due an evaluation: a multiple of ``eval_freq`` (0 included)
+        that has none recorded yet (a resumed run has the evaluations its checkpoint holds)."""
+        return step % self.cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals)
+
     def _eval(self, step: int) -> bool:
         """Evaluate and log; False when a stop cut it short (not recorded: it runs again on resume).
         Data-parallel: rank 0 evaluates, the others wait for its result and record it too."""
@@ -334,7 +341,7 @@ class OfflineTrainer:
         try:
             with stop.handle_signals():
                 while step < cfg.steps and not stop.agree():  # data-parallel: the ranks agree here
-                    if step % cfg.eval_freq == 0 and not any(e["iteration"] == step for e in self.evals):
+                    if self._eval_due(step):
                         if not self._eval(step):
                             break  # stopped during the evaluation: it runs again on resume
                         if step > 0 and cfg.save_agent:
@@ -350,8 +357,7 @@ class OfflineTrainer:
                     self.logger.progress(step)
                 # The final model is evaluated too (the reference's loop stops before it): a stop during this
                 # evaluation saves below, and the evaluation runs again on resume.
-                if (not stop and step >= cfg.steps and step % cfg.eval_freq == 0
-                        and not any(e["iteration"] == step for e in self.evals)):
+                if not stop and step >= cfg.steps and self._eval_due(step):
                     self._eval(step)
                 if stop:
                     # A safe point: the update or evaluation episode in progress has completed.
