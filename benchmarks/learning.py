@@ -300,6 +300,19 @@ def _fmt(metric: str, v: float | None) -> str:
     return f"{v:.2f}" if metric == "success" else f"{v:.0f}"
 
 
+def result_cell(r: dict) -> str:
+    """The results table's verdict for one run row of :func:`parity_rows`; a run still going also shows its
+    latest evaluation, e.g. ``running (last evaluation 869 at 50k frames)``."""
+    if r["verdict"] != "pending":
+        return r["verdict"]
+    if not r["started"]:
+        return "not started"
+    if r["final"] is not None:
+        return "pending (seed 2)"
+    last = max(r["evals"])
+    return f"running (last evaluation {_fmt(r['metric'], r['evals'][last][0])} at {last / 1000:.0f}k frames)"
+
+
 def parity_report(args: argparse.Namespace) -> None:
     """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``)."""
     out, page, plots = Path(args.out), Path(args.page), Path(args.plots)
@@ -312,10 +325,7 @@ def parity_report(args: argparse.Namespace) -> None:
         m = r["metric"]
         pub = ", ".join(_fmt(m, v) for v in r["published"]) or "n/a"
         threshold = _fmt(m, pass_threshold(r["task"], r["published"])) if r["published"] else "-"
-        result = r["verdict"]
-        if result == "pending":
-            result = f"running ({r['frames']:,} frames)" if r["started"] and r["final"] is None else \
-                ("not started" if not r["started"] else "pending (seed 2)")
+        result = result_cell(r)
         wall = f"{r['elapsed'] / 3600:.1f} h" if r["elapsed"] else "-"
         speed = f"{r['speed']:.1f}" if r["speed"] else "-"
         table.append(f"| {r['task']} | {r['obs']} | {r['model_size']} | {r['seed']} | {_fmt(m, r['final'])} | "
