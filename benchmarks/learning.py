@@ -58,12 +58,14 @@ def run(args: argparse.Namespace) -> None:
 
 # The learning-parity panel: (task, model_size, obs). Each runs to 100k environment frames with the paper's
 # hyperparameters and the default (fast) numerics; PARITY_PROTOCOL evaluates with 3 episodes every 10k frames and
-# with 10 episodes (the published curves' protocol) at the final point.
+# with 10 episodes (the published curves' protocol) at the final point. The pixel run uses the 5M model, as the
+# published pixel curves do: the conv encoder outputs 512 features, which the 1M preset's latent_dim (128) cannot
+# take, in the reference as here.
 PANEL = [
     ("cartpole-swingup", 1, "state"), ("reacher-easy", 1, "state"), ("cup-catch", 1, "state"),
     ("finger-spin", 1, "state"), ("pendulum-swingup", 1, "state"), ("finger-turn-easy", 1, "state"),
     ("walker-run", 1, "state"), ("walker-run", 5, "state"), ("mw-drawer-open", 1, "state"),
-    ("finger-spin", 1, "rgb"),
+    ("finger-spin", 5, "rgb"),
 ]
 PARITY_FRAMES = 100_000
 PARITY_PROTOCOL = ["eval_freq=5000", "eval_episodes=3", "final_eval_episodes=10", "checkpoint_freq=2500"]
@@ -233,16 +235,19 @@ def read_eval(path: Path, metric: str) -> dict[int, tuple[float, int | None]]:
     return out
 
 
-def run_speed(run_dir: Path, seed_steps: int = 2500) -> float | None:
-    """Median agent steps/s of the run's training episodes after the seed phase (train.csv)."""
+def run_speed(run_dir: Path) -> float | None:
+    """Median agent steps/s of the run's training episodes after the seed phase (train.csv): the episodes after
+    the first one with updates, which also holds the seed phase's burst of pretraining updates (whatever the
+    domain's seed-phase length)."""
     import statistics
 
     path = run_dir / "train.csv"
     if not path.is_file():
         return None
     with open(path) as f:
-        rates = [float(r["agent_steps_per_second"]) for r in csv.DictReader(f)
-                 if int(float(r["agent_step"])) > seed_steps + 500 and r.get("agent_steps_per_second")]
+        rows = [r for r in csv.DictReader(f) if r.get("agent_steps_per_second")]
+    first = next((i for i, r in enumerate(rows) if int(float(r.get("num_updates") or 0)) > 0), None)
+    rates = [float(r["agent_steps_per_second"]) for r in rows[first + 1:]] if first is not None else []
     return statistics.median(rates) if rates else None
 
 

@@ -42,6 +42,27 @@ def test_verdict_success_rate(learning):
     assert learning.verdict("mw-drawer-open", {1: 0.7, 2: 1.0}, [1.0, 1.0, 1.0]) == "pass"
 
 
+def test_every_panel_command_is_a_valid_configuration(learning, tmp_path):
+    """A panel run must not fail at start-up after hours of waiting for its turn: each command's keys make a valid
+    configuration (the env is not built here)."""
+    from tdmpc2.config import parse_overrides
+
+    for task, model_size, obs in learning.PANEL:
+        cmd = learning.parity_command(task, model_size, obs, 1, tmp_path)
+        assert cmd[1:4] == ["-m", "tdmpc2", "train"]
+        cfg = parse_overrides(cmd[4:])
+        assert (cfg.task, cfg.model_size, cfg.obs, cfg.steps) == (task, model_size, obs, 50_000)
+
+
+def test_pixels_need_the_encoders_width_as_latent_dim():
+    from tdmpc2.config import ConfigError, parse_overrides
+
+    with pytest.raises(ConfigError, match=r"latent_dim=128, the model_size=1 preset's\). The paper's pixel runs use "
+                       r"the default 5M model"):
+        parse_overrides(["task=finger-spin", "obs=rgb", "model_size=1"])
+    assert parse_overrides(["task=finger-spin", "obs=rgb", "model_size=5"]).latent_dim == 512
+
+
 def test_parse_entry(learning):
     assert learning.parse_entry("walker-run") == ("walker-run", 1, "state")
     assert learning.parse_entry("walker-run:5") == ("walker-run", 5, "state")
@@ -80,3 +101,14 @@ def test_parity_rows_from_csv(learning, tmp_path, monkeypatch):
     assert learning.result_cell(w) == "running (last evaluation 300 at 20k frames)"
     assert learning.result_cell(a) == "pass" and learning.result_cell(rows[("walker-run", 5, "state", 1)]) == \
         "not started"
+
+
+def test_run_speed_is_the_median_after_the_pretraining_episode(learning, tmp_path):
+    # Meta-World-like: 100-step episodes, seed phase 1,000 steps; the episode with the pretraining burst is slow
+    rows = ["agent_step,num_updates,agent_steps_per_second"]
+    rows += [f"{100 * i},0,500" for i in range(1, 11)]  # seed phase: random actions, no updates
+    rows += ["1100,1100,0.2", "1200,1200,2.0", "1300,1300,3.0", "1400,1400,2.5"]
+    _write(tmp_path / "train.csv", "\n".join(rows) + "\n")
+    assert learning.run_speed(tmp_path) == 2.5
+    _write(tmp_path / "train.csv", "\n".join(rows[:11]) + "\n")
+    assert learning.run_speed(tmp_path) is None  # no episode after the pretraining one yet

@@ -498,7 +498,10 @@ def validate(cfg: Config) -> Config:
     if cfg.obs == "rgb" and cfg.latent_dim != cfg.num_channels * 16:
         raise ConfigError(
             f"obs=rgb: the conv encoder outputs num_channels*4*4 = {cfg.num_channels * 16} features, so latent_dim "
-            f"must equal that (got latent_dim={cfg.latent_dim})"
+            f"must equal that (got latent_dim={cfg.latent_dim}"
+            + (f", the model_size={cfg.model_size} preset's" if cfg.model_size is not None else "")
+            + "). The paper's pixel runs use the default 5M model (model_size=5, latent_dim 512); the reference "
+            "cannot run pixels at model_size=1 or 317 either"
         )
     if cfg.obs == "rgb" and cfg.multitask:
         raise ConfigError("obs=rgb is not supported for multitask task sets (mt30/mt80/set:...): they are state-based")
