@@ -68,3 +68,52 @@ def test_state_dict_round_trip():
     other.load_state_dict(state)
     assert np.array_equal(buf.sample_indices(), other.sample_indices())
     assert torch.equal(buf.sample().obs, other.sample().obs)
+
+
+def test_a_cut_episode_is_drawn_by_its_weight():
+    """Weights below 1 (episodes a stop cut short) scale an episode's chance in trajectory sampling; whole
+    episodes keep the reference's uniform draw, with exactly the same random numbers as before."""
+    buf = ReplayBuffer(10_000, horizon=3, batch_size=8000, seed=0)
+    for i in range(3):
+        buf.add(episode(99, i))  # whole: 100 rows
+    plain = ReplayBuffer(10_000, horizon=3, batch_size=8000, seed=0)
+    for i in range(3):
+        plain.add(episode(99, i))
+    expect = np.random.default_rng(0)
+    ep = expect.integers(0, 3, size=8000)
+    start = np.array([0, 100, 200])[ep] + expect.integers(0, 97, size=8000)  # 97 windows of 4 rows
+    assert np.array_equal(plain.sample_indices()[0], start)  # all whole: the uniform draw as it always was
+    buf.add(episode(20, 3), weight=0.2)  # 20 of 100 steps, then stopped
+    first = buf.sample().obs[0, :, 0]
+    share = (first == 3).float().mean().item()
+    assert abs(share - 0.2 / 3.2) < 0.01  # uniform over episodes would give 0.25
+    for i in range(3):
+        assert abs((first == i).float().mean().item() - 1 / 3.2) < 0.02
+    buf.sampling = "window"  # weights do not change window sampling (already by size)
+    share = (buf.sample().obs[0, :, 0] == 3).float().mean().item()
+    assert abs(share - 18 / (3 * 97 + 18)) < 0.01
+    with np.testing.assert_raises(ValueError):
+        buf.add(episode(5, 4), weight=0.0)
+
+
+def test_cut_weights_survive_state_and_eviction_and_are_inferred_for_old_checkpoints():
+    buf = ReplayBuffer(250, horizon=3, batch_size=16, seed=0)
+    buf.add(episode(99, 0))
+    buf.add(episode(30, 1), weight=0.3)
+    buf.add(episode(99, 2))  # rows 131..230
+    state = buf.state_dict()
+    assert state["weights"].tolist() == [1.0, 0.3, 1.0]
+    other = ReplayBuffer(250, horizon=3, batch_size=16, seed=0)
+    other.load_state_dict(state)
+    assert other.has_weights and other._weights.tolist() == [1.0, 0.3, 1.0]
+    other.add(episode(99, 3))  # wraps to rows 0..99: evicts episode 0
+    assert other._ids.tolist() == [1, 2, 3] and other._weights.tolist() == [0.3, 1.0, 1.0]
+    # a checkpoint of an earlier version: no weights; a short episode that did not end terminated was cut by a stop
+    old = {k: v for k, v in state.items() if k != "weights"}
+    again = ReplayBuffer(250, horizon=3, batch_size=16, seed=0)
+    again.load_state_dict(old)
+    assert not again.has_weights and again._weights.tolist() == [1.0, 1.0, 1.0]
+    assert again.infer_cut_weights(99) == 1 and again._weights.tolist() == [1.0, 30 / 99, 1.0]  # 99-step episodes
+    short_done = ReplayBuffer(250, horizon=3, batch_size=16, seed=0)
+    short_done.add(episode(30, 0, terminated=True))  # ended terminated: a whole (episodic) episode
+    assert short_done.infer_cut_weights(99) == 0 and short_done._weights.tolist() == [1.0]

@@ -163,6 +163,8 @@ def test_sigterm_during_an_update_stops_at_the_next_safe_point_and_resumes(tmp_p
     t = ckpt["trainer"]
     assert (t["step"], t["num_updates"], t["pending_updates"]) == (61, 30, 30)
     assert_consistent(ckpt)
+    # the episode in progress (21 of its 40 steps) is stored with the weight of its share of a whole one
+    assert ckpt["buffer"]["lens"].tolist() == [41, 22] and ckpt["buffer"]["weights"].tolist() == [1.0, 21 / 40]
     second = trainer_for(tmp_path, "resume=true")
     result = second.train()
     assert not result.interrupted and result.step == 200 and result.num_updates == 200
@@ -170,6 +172,24 @@ def test_sigterm_during_an_update_stops_at_the_next_safe_point_and_resumes(tmp_p
     final = second.agent.model.state_dict()
     assert not torch.equal(initial["encoder.0.weight"], final["encoder.0.weight"])
     assert not torch.equal(initial["pi_net.2.weight"], final["pi_net.2.weight"])
+
+
+def test_resuming_a_checkpoint_without_weights_finds_the_episodes_stops_cut_short(tmp_path, capsys):
+    """Checkpoints of earlier versions recorded no sampling weights: on resume, a stored episode shorter than the
+    task's episodes that did not end terminated gets the weight a stop gives it now."""
+    first = trainer_for(tmp_path)
+    signal_at_call(first.agent, "update", 30)
+    first.train()  # stops at agent step 61: episodes of 40 and 21 steps
+    path = tmp_path / "models" / "checkpoint.pt"
+    ckpt = ckpt_io.load_file(path)
+    del ckpt["buffer"]["weights"]
+    del first
+    ckpt_io.previous_path(path).unlink(missing_ok=True)
+    torch.save(ckpt, path)
+    capsys.readouterr()
+    second = trainer_for(tmp_path, "resume=true")
+    assert second.buffer._weights.tolist() == [1.0, 21 / 40]
+    assert "1 stored episode(s) cut short by earlier stops are now drawn by their length" in capsys.readouterr().out
 
 
 def test_stop_during_evaluation_redoes_it_on_resume(tmp_path):
@@ -328,6 +348,7 @@ def test_checkpoint_of_the_previous_format_resumes(tmp_path, capsys):
     del buf["store"]
     for key in ("pending_updates", "env_resets", "action_rng"):
         del ckpt["trainer"][key]
+    del buf["weights"]
     ckpt["config"] = {k: v for k, v in ckpt["config"].items() if k != "nonfinite"}
     ckpt["config"]["save_buffer"] = True
     stored = len(first.buffer.episodes())

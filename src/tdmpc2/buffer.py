@@ -37,6 +37,8 @@ class ReplayBuffer:
         batch_size: number of slices per batch.
         sampling: "trajectory" (reference/torchrl SliceSampler: episode uniformly, then a start uniformly) or
             "window" (uniform over all valid windows, so long and short episodes are sampled by their size).
+            In "trajectory" sampling an episode can carry a weight below 1 (:meth:`add`): the part of an episode
+            that a stopped run cut short, so that resuming does not sample its steps more often than others.
         seed: seed of the sampling RNG.
         store: folder for memory-mapped storage (see the module docstring); None: storage in memory.
     """
@@ -48,6 +50,7 @@ class ReplayBuffer:
         self._maps: dict[str, np.memmap] = {}
         self._row_episode: torch.Tensor | None = None  # store only: episode id + 1 per row (0: never written)
         self.dropped_on_load = 0  # episodes of a loaded index whose rows had been overwritten
+        self.has_weights = True  # False after loading a checkpoint that recorded no sampling weights
         self.horizon = horizon
         self.batch_size = batch_size
         self.sampling = sampling
@@ -58,6 +61,7 @@ class ReplayBuffer:
         self._starts = np.zeros(0, dtype=np.int64)
         self._lens = np.zeros(0, dtype=np.int64)
         self._ids = np.zeros(0, dtype=np.int64)
+        self._weights = np.zeros(0, dtype=np.float64)  # "trajectory" sampling weight per episode (1: a whole one)
         self.num_episodes = 0  # episodes ever added
         self.num_rows_added = 0
 
@@ -90,6 +94,7 @@ class ReplayBuffer:
         buf._lens = np.asarray(lens, dtype=np.int64).copy()
         n = len(buf._starts)
         buf._ids = np.arange(n, dtype=np.int64)
+        buf._weights = np.ones(n, dtype=np.float64)
         buf.num_episodes, buf.num_rows_added, buf._cursor = n, int(buf._lens.sum()), rows
         return buf
 
@@ -143,8 +148,16 @@ class ReplayBuffer:
         for m in self._maps.values():
             m.flush()
 
-    def add(self, episode: dict[str, torch.Tensor]) -> None:
-        """Add one finished episode: tensors with T+1 rows (keys obs, action, reward, terminated[, task])."""
+    def add(self, episode: dict[str, torch.Tensor], weight: float = 1.0) -> None:
+        """Add one finished episode: tensors with T+1 rows (keys obs, action, reward, terminated[, task]).
+
+        ``weight`` (0, 1]: its chance of being drawn relative to a whole episode in "trajectory" sampling. A stopped
+        run stores the episode in progress with weight (its steps / the task's episode length), and the resumed run
+        starts a whole new one: the fragment's steps are then drawn as often as any other episode's steps, as they
+        would have been in an episode that went on, instead of as often as a whole episode's (uniform over
+        episodes gives each one the same share)."""
+        if not 0.0 < weight <= 1.0:
+            raise ValueError(f"an episode's sampling weight must be in (0, 1], got {weight}")
         n = int(episode["obs"].shape[0])
         if n > self.capacity:
             raise ValueError(f"episode of {n} rows does not fit a buffer of {self.capacity} rows")
@@ -160,6 +173,7 @@ class ReplayBuffer:
         # Evict stored episodes that overlap the rows about to be written (FIFO).
         keep = (self._starts + self._lens <= lo) | (self._starts >= hi)
         self._starts, self._lens, self._ids = self._starts[keep], self._lens[keep], self._ids[keep]
+        self._weights = self._weights[keep]
         for k, v in episode.items():
             data[k][lo:hi] = v
         if self._row_episode is not None:
@@ -167,9 +181,23 @@ class ReplayBuffer:
         self._starts = np.append(self._starts, lo)
         self._lens = np.append(self._lens, n)
         self._ids = np.append(self._ids, self.num_episodes)
+        self._weights = np.append(self._weights, float(weight))
         self.num_episodes += 1
         self.num_rows_added += n
         self._cursor = hi
+
+    def infer_cut_weights(self, episode_length: int) -> int:
+        """Weights for a buffer from a checkpoint that recorded none (earlier versions): an episode shorter than
+        ``episode_length`` steps that did not end terminated can only have been cut short by a stop, so it gets
+        the weight :meth:`add` gives such an episode now (steps / episode_length). Returns how many were found."""
+        if self._data is None or not len(self._starts):
+            return 0
+        steps = self._lens - 1
+        last = torch.from_numpy(self._starts + self._lens - 1)
+        ended_terminated = self._data["terminated"][last].float().numpy().reshape(-1) > 0
+        cut = (steps < episode_length) & ~ended_terminated & (steps > 0)
+        self._weights = np.where(cut, np.maximum(steps, 1) / episode_length, self._weights)
+        return int(cut.sum())
 
     def episodes(self) -> list[dict[str, torch.Tensor]]:
         """The stored episodes, oldest first, each as a dict of its T+1 rows (views into the storage)."""
@@ -190,8 +218,11 @@ class ReplayBuffer:
         if self.sampling == "window":
             p = windows[valid] / windows[valid].sum()
             ep = self.rng.choice(valid, size=self.batch_size, p=p)
-        else:
+        elif (self._weights[valid] == 1.0).all():  # whole episodes only: the reference's uniform draw
             ep = valid[self.rng.integers(0, len(valid), size=self.batch_size)]
+        else:
+            w = self._weights[valid]
+            ep = self.rng.choice(valid, size=self.batch_size, p=w / w.sum())
         start = self._starts[ep] + self.rng.integers(0, windows[ep])
         idx: np.ndarray = (start[None, :] + np.arange(self.horizon + 1)[:, None]).astype(np.int64)
         return idx
@@ -228,6 +259,7 @@ class ReplayBuffer:
             "starts": self._starts.copy(),
             "lens": self._lens.copy(),
             "ids": self._ids.copy(),
+            "weights": self._weights.copy(),
             "num_episodes": self.num_episodes,
             "num_rows_added": self.num_rows_added,
             "rng": self.rng.bit_generator.state,
@@ -258,6 +290,9 @@ class ReplayBuffer:
             self._allocate(like, reopen=True)
         self._cursor = state["cursor"]
         self._starts, self._lens, self._ids = state["starts"], state["lens"], state["ids"]
+        # Checkpoints of earlier versions have no weights: every episode counts as whole (see infer_cut_weights).
+        self.has_weights = "weights" in state
+        self._weights = np.asarray(state.get("weights", np.ones(len(self._starts))), dtype=np.float64).copy()
         self.num_episodes, self.num_rows_added = state["num_episodes"], state["num_rows_added"]
         self.rng.bit_generator.state = state["rng"]
         if self._row_episode is not None and state.get("data") is not None:
@@ -270,3 +305,4 @@ class ReplayBuffer:
             self.dropped_on_load = int((~ok).sum())
             if self.dropped_on_load:
                 self._starts, self._lens, self._ids = self._starts[ok], self._lens[ok], self._ids[ok]
+                self._weights = self._weights[ok]

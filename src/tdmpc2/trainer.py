@@ -276,6 +276,11 @@ class OnlineTrainer:
             if self.buffer.dropped_on_load:
                 notes.append(f"warning: {self.buffer.dropped_on_load} stored episodes were overwritten after the "
                              "checkpoint (the run was killed): resuming without them")
+            if not self.buffer.has_weights:  # a checkpoint of an earlier version: find the episodes stops cut short
+                cut = self.buffer.infer_cut_weights(self.spec.episode_length)
+                if cut:
+                    notes.append(f"{cut} stored episode(s) cut short by earlier stops are now drawn by their length "
+                                 "in sampling, as a stopped run stores them now")
         elif self.num_updates > 0 or self.step > 0:
             notes.append("warning: the checkpoint has no replay buffer (save_buffer=false): learning restarts from "
                          "an empty buffer (updates wait for the first episode)")
@@ -379,14 +384,19 @@ class OnlineTrainer:
         """Agent steps before ``step`` in episodes not (yet) in the buffer: what a checkpoint at ``step`` drops."""
         return sum((step - s.start) // self.num_envs for s in slots if s.ep) if self._vector_schedule else 0
 
-    def _store_episodes(self, step: int, slots: list[_EnvSlot], which: list[int], metrics: MetricSums) -> None:
+    def _store_episodes(self, step: int, slots: list[_EnvSlot], which: list[int], metrics: MetricSums,
+                        cut: bool = False) -> None:
         """Episodes of envs ``which`` into the buffer, each with its train.csv row (metrics: the updates since the
-        last row, emptied here)."""
+        last row, emptied here). ``cut``: episodes a stop ends early, stored with the sampling weight of their
+        share of a whole episode (see :meth:`ReplayBuffer.add`)."""
         means = _metric_means(metrics)
         metrics.clear()
         self._check_updates(step, means)
         for i in which:
-            self.buffer.add(self._finish_episode(slots[i].ep))
+            episode = self._finish_episode(slots[i].ep)
+            steps = int(episode["obs"].shape[0]) - 1
+            weight = min(1.0, steps / self.spec.episode_length) if cut else 1.0
+            self.buffer.add(episode, weight=weight)
             slots[i].ep = {}
             self.episodes += 1
             self._log_episode(step, slots[i], means, env=i if self.num_envs > 1 else None)
@@ -455,7 +465,7 @@ class OnlineTrainer:
         """Checkpoint at a safe point: every episode in progress ends here (stored as truncated, logged)."""
         open_eps = [i for i, s in enumerate(slots) if s.ep and len(s.ep["obs"]) > 1]
         if open_eps:
-            self._store_episodes(step, slots, open_eps, metrics)
+            self._store_episodes(step, slots, open_eps, metrics, cut=True)
         for s in slots:
             s.ep, s.done = {}, True
         if self.cfg.save_agent:
