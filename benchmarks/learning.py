@@ -18,9 +18,10 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
-import subprocess
 import sys
 from pathlib import Path
+
+from tdmpc2.stop import run_in_turn
 
 REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "results"
 
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> None:
                    f"steps={args.frames // repeat}", f"work_dir={work}", "resume=true", "save_buffer=true",
                    *args.overrides]
             print("$", " ".join(cmd), flush=True)
-            subprocess.run(cmd, check=True)
+            run_in_turn(cmd)
 
 
 # The learning-parity panel: (task, model_size, obs). Each runs to 100k environment frames with the paper's
@@ -132,7 +133,8 @@ def parity(args: argparse.Namespace) -> None:
             with open(work / "machine.jsonl", "a") as f:
                 f.write(json.dumps(machine_facts()) + "\n")
             print("$", " ".join(cmd), flush=True)
-            subprocess.run([*cmd, *args.overrides], check=True)
+            run_in_turn([*cmd, *args.overrides])
+
 
 
 def pass_threshold(task: str, published: list[float]) -> float:
@@ -384,7 +386,8 @@ runs) and, where published, SAC (green) and DreamerV3 (purple). The published cu
 ## Reproduce
 
 Each run is resumable: the same command continues it from its last checkpoint (the replay buffer, kept in the run
-folder, is part of the run's state). Results land in
+folder, is part of the run's state). Ctrl-C or SIGTERM to the script stops the run in progress at its next safe
+point, with a checkpoint, and starts no further run. Results land in
 `benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`, `train.csv`, `config.json`,
 `machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`.
 

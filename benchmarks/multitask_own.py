@@ -29,7 +29,6 @@ import csv
 import json
 import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -37,12 +36,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from tdmpc2.evaluation import has_normalized_score, normalized_score  # noqa: E402
+from tdmpc2.stop import run_in_turn  # noqa: E402
 
 
 def tdmpc2(*args: str) -> None:
+    """One stage's command. A stop (Ctrl-C, SIGTERM) is passed on to it; once it has checkpointed, the benchmark
+    ends (rerunning it resumes every stage) instead of going on to the next stage."""
     cmd = [sys.executable, "-m", "tdmpc2", *args]
     print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    run_in_turn(cmd)
 
 
 def run_task(run: Path) -> str:

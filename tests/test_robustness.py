@@ -604,3 +604,45 @@ def test_a_signal_while_nothing_to_save_exits_at_once_with_code_0():
         assert done.returncode == 0, done.stderr
         assert f"stopped (SIG{sig}) while compiling: nothing to save" in done.stderr
         assert "not reached" not in done.stdout
+
+
+_CHILD = """
+import pathlib, signal, sys, time
+out = pathlib.Path(sys.argv[1])
+got = []
+for s in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(s, lambda signum, frame: got.append(signum))
+out.mkdir()
+(out / "started").write_text("")
+while not got:
+    time.sleep(0.01)
+time.sleep(0.5)  # the safe stop and its checkpoint take a while; a second signal would arrive meanwhile
+(out / "stopped").write_text(str(len(got)))
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_benchmark_scripts_pass_a_stop_on_once_and_do_not_start_the_next_run(tmp_path, signum):
+    """stop.run_in_turn (benchmarks/learning.py parity, multitask_own.py): a signal to the script reaches the
+    training child exactly once (Ctrl-C in a terminal is not doubled into a stop-at-once), the script waits for
+    the child's safe stop, exits with its code and starts no further run. subprocess.run would SIGKILL the child
+    0.25 s after a Ctrl-C."""
+    child = tmp_path / "child.py"
+    child.write_text(_CHILD)
+    script = (
+        "import sys\n"
+        "from tdmpc2.stop import run_in_turn\n"
+        f"run_in_turn([sys.executable, {str(child)!r}, {str(tmp_path / 'first')!r}])\n"
+        f"run_in_turn([sys.executable, {str(child)!r}, {str(tmp_path / 'second')!r}])\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    for _ in range(3000):
+        if (tmp_path / "first" / "started").is_file():
+            break
+        threading.Event().wait(0.01)
+    os.kill(parent.pid, signum)
+    out, _ = parent.communicate(timeout=60)
+    assert parent.returncode == 0
+    assert (tmp_path / "first" / "stopped").read_text() == "1"  # one signal, and the stop completed
+    assert not (tmp_path / "second").exists()
+    assert f"stopped ({signal.Signals(signum).name}); rerun the same command to continue" in out

@@ -143,3 +143,47 @@ class _LocalStop(StopRequest):
 
     def __bool__(self) -> bool:
         return bool(self.source) or self.source.pending is not None
+
+
+def run_child(cmd: list[str]) -> tuple[int, str | None]:
+    """Run ``cmd`` (a ``tdmpc2`` command, e.g. one run of a benchmark script) and wait for it, passing stops on.
+
+    SIGINT and SIGTERM sent to this process are forwarded to the child, one for one, and this process waits
+    while the child stops at its safe point and checkpoints. The child runs in its own process group, so Ctrl-C
+    in a terminal reaches it only through here: sent to the whole group, it would arrive twice (from the terminal
+    and forwarded) and count as the second signal that stops at once without saving. (``subprocess.run`` instead
+    kills its child 0.25 s after a Ctrl-C.) Signals in this process are handled only while the child runs.
+
+    Returns:
+        (the child's exit code, the name of the first signal forwarded to it or None): a caller that runs several
+        commands in turn stops after a child that was stopped, instead of starting the next.
+    """
+    import subprocess
+
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    got: list[str] = []
+
+    def forward(signum: int, _frame: object) -> None:
+        got.append(signal.Signals(signum).name)
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    previous = {s: signal.signal(s, forward) for s in SIGNALS}
+    try:
+        rc = proc.wait()  # resumes after each handled signal (PEP 475)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return rc, got[0] if got else None
+
+
+def run_in_turn(cmd: list[str]) -> None:
+    """:func:`run_child` for scripts that run several commands one after another (benchmarks): after a child that
+    was stopped, say how to continue and end the script with the child's exit code (0: it checkpointed) instead of
+    starting the next command; a failed command ends it with an error naming the command."""
+    rc, stopped = run_child(cmd)
+    if stopped:
+        print(f"stopped ({stopped}); rerun the same command to continue", flush=True)
+        raise SystemExit(rc)
+    if rc != 0:
+        raise SystemExit(f"command failed with exit code {rc}: {' '.join(cmd)}")
