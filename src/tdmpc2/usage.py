@@ -128,8 +128,9 @@ COMMANDS["dataset"] = (
     "tdmpc2 dataset {info PATH | convert SRC DST | export task=SET out=DIR runs=...} key=value ...",
     "check, convert and export multitask datasets",
     "Datasets for offline training (tdmpc2 train task=SET data_dir=DIR). `info PATH` checks a dataset or *.pt "
-    "chunks in full (shapes, dims, task ids and counts per task, row boundaries and lengths, NaN/inf, non-zero "
-    "padded dims) and prints a summary; exit status 1 when a check fails. `convert SRC DST` turns released *.pt "
+    "chunks in full (shapes, dims, task ids and counts per task, row boundaries and lengths, NaN/inf) and prints a "
+    "summary; exit status 1 when a check fails. Non-zero values in padded dims are a warning (training uses the "
+    "values as they are, as the reference does). `convert SRC DST` turns released *.pt "
     "chunks into the memory-mapped layout, which training reads without loading it into memory. `export` makes a "
     "dataset of a task set from finished online runs (their saved replay buffers) and/or fresh rollouts of "
     "checkpoints, with obs and actions zero-padded to the set's dims and the set's task ids.")
