@@ -309,7 +309,7 @@ def _fmt(metric: str, v: float | None) -> str:
 
 def result_cell(r: dict) -> str:
     """The results table's verdict for one run row of :func:`parity_rows`; a run still going also shows its
-    latest evaluation, e.g. ``running (last evaluation 869 at 50k frames)``."""
+    latest evaluation, e.g. ``running (last evaluation 869 at 50,218 frames)``."""
     if r["verdict"] != "pending":
         return r["verdict"]
     if not r["started"]:
@@ -317,7 +317,7 @@ def result_cell(r: dict) -> str:
     if r["final"] is not None:
         return "pending (seed 2)"
     last = max(r["evals"])
-    return f"running (last evaluation {_fmt(r['metric'], r['evals'][last][0])} at {last / 1000:.0f}k frames)"
+    return f"running (last evaluation {_fmt(r['metric'], r['evals'][last][0])} at {last:,} frames)"
 
 
 def parity_report(args: argparse.Namespace) -> None:

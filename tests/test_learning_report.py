@@ -98,7 +98,7 @@ def test_parity_rows_from_csv(learning, tmp_path, monkeypatch):
     assert (w["final"], w["frames"], w["verdict"], w["started"]) == (None, 20_000, "pending", True)
     assert not rows[("walker-run", 5, "state", 1)]["started"]
     assert rows[("reacher-easy", 1, "state", 1)]["verdict"] == "n/a"  # no published curve in this reference dir
-    assert learning.result_cell(w) == "running (last evaluation 300 at 20k frames)"
+    assert learning.result_cell(w) == "running (last evaluation 300 at 20,000 frames)"
     assert learning.result_cell(a) == "pass" and learning.result_cell(rows[("walker-run", 5, "state", 1)]) == \
         "not started"
 
