@@ -369,7 +369,7 @@ where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
 process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below. The state runs use the
-1M model (model_size=1) against the published 5M curves; the pixel run uses the 5M model, as the published pixel
+1M model (model_size=1; walker-run also the 5M model) against the published curves of 5M models; the pixel run uses the 5M model, as the published pixel
 curves do: the conv encoder's 512 features need latent_dim 512, which the 1M preset does not have (nor can the
 reference run pixels at model_size=1).
 Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs; a run
