@@ -120,8 +120,9 @@ def machine_facts() -> dict:
 
 
 def parity(args: argparse.Namespace) -> None:
-    """Run panel entries given as task[:model_size[:obs]], one after another (each resumable with the same command).
-    Every start or resume appends the machine's facts to ``machine.jsonl`` in the run directory."""
+    """Run panel entries given as task[:model_size[:obs]], one after another (each resumable with the same command;
+    a run already evaluated at 100k frames is skipped). Every start or resume appends the machine's facts to
+    ``machine.jsonl`` in the run directory."""
     import json
 
     for name in args.runs:
@@ -129,6 +130,10 @@ def parity(args: argparse.Namespace) -> None:
         for seed in args.seeds:
             cmd = parity_command(task, model_size, obs, seed, Path(args.out), sys.executable)
             work = parity_dir(Path(args.out), task, model_size, obs, seed)
+            if (work / "eval.csv").is_file() and PARITY_FRAMES in read_eval(work / "eval.csv", metric_for(task)):
+                # A finished run keeps no checkpoint: its command would start it again from scratch.
+                print(f"{work}: complete (evaluated at {PARITY_FRAMES:,} frames), skipped", flush=True)
+                continue
             work.mkdir(parents=True, exist_ok=True)
             with open(work / "machine.jsonl", "a") as f:
                 f.write(json.dumps(machine_facts()) + "\n")
@@ -368,10 +373,10 @@ where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and
 
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
-process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below. The state runs use the
-1M model (model_size=1; walker-run also the 5M model) against the published curves of 5M models; the pixel run uses the 5M model, as the published pixel
-curves do: the conv encoder's 512 features need latent_dim 512, which the 1M preset does not have (nor can the
-reference run pixels at model_size=1).
+process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below. The state runs use
+the 1M model (model_size=1; walker-run also the 5M model) against the published curves of 5M models; the pixel
+run uses the 5M model, as the published pixel curves do: the conv encoder's 512 features need latent_dim 512,
+which the 1M preset does not have (nor can the reference run pixels at model_size=1).
 Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs; a run
 still in progress shows the frames it has reached and its wall time so far.
 

@@ -112,3 +112,19 @@ def test_run_speed_is_the_median_after_the_pretraining_episode(learning, tmp_pat
     assert learning.run_speed(tmp_path) == 2.5
     _write(tmp_path / "train.csv", "\n".join(rows[:11]) + "\n")
     assert learning.run_speed(tmp_path) is None  # no episode after the pretraining one yet
+
+
+def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, monkeypatch, capsys):
+    """A finished run keeps no checkpoint, so its command would start it over: the runner skips it."""
+    import argparse
+
+    header = "step,agent_step,episode_reward,episode_success,elapsed_time,eval_episodes\n"
+    _write(tmp_path / "cartpole-swingup" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n100000,50000,800,0,9,10\n")
+    _write(tmp_path / "reacher-easy" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n")  # running
+    ran: list[list[str]] = []
+    monkeypatch.setattr(learning, "run_in_turn", ran.append)
+    args = argparse.Namespace(runs=["cartpole-swingup", "reacher-easy"], seeds=[1], out=str(tmp_path), overrides=[])
+    learning.parity(args)
+    assert [c[4] for c in ran] == ["task=reacher-easy"]
+    assert "complete (evaluated at 100,000 frames), skipped" in capsys.readouterr().out
+    assert not (tmp_path / "cartpole-swingup" / "1" / "1" / "machine.jsonl").exists()
