@@ -83,3 +83,23 @@ def test_fast_path_auto_resolves_per_device():
     eager = resolve_fast_path(parse_overrides(["compile=false"]), torch.device("cpu"))
     assert eager.compile is False and eager.dtype == "float32"
     assert resolve_fast_path(parse_overrides(["dtype=float32"]), torch.device("cpu")).dtype == "float32"
+
+
+def test_mt30_19m_latent_size_applies_when_finetuning_from_mt30(tmp_path):
+    """Spec §1.3: the 19M model has latent_dim 512 on mt30. A finetuning run names a single task, and its set is
+    known from finetune_set= or, once read, from the checkpoint: both give the mt30 size."""
+    from tdmpc2.finetune import resolve_finetune
+
+    assert parse_overrides(["task=mt30", "model_size=19"]).latent_dim == 512
+    assert parse_overrides(["task=mt80", "model_size=19"]).latent_dim == 768
+    assert parse_overrides(["task=walker-run", "model_size=19", "finetune_set=mt30"]).latent_dim == 512
+    assert parse_overrides(["task=walker-run", "model_size=19", "finetune_set=mt30", "latent_dim=256"]).latent_dim \
+        == 256  # explicit keys win
+    # an official mt30 file (30 task embeddings): the set, and with it the latent size, come from the checkpoint
+    path = tmp_path / "mt30-19M.pt"
+    torch.save({"model": {"_encoder.state.0.weight": torch.zeros(1024, 88), "_task_emb.weight": torch.zeros(30, 64)}},
+               path)
+    cfg, _ = resolve_finetune(parse_overrides(["task=walker-run", "model_size=19", f"finetune={path}"]))
+    assert (cfg.finetune_set, cfg.latent_dim) == ("mt30", 512)
+    cfg, _ = resolve_finetune(parse_overrides(["task=walker-run", "model_size=5", f"finetune={path}"]))
+    assert cfg.latent_dim == 512  # the 5M preset's own size, untouched

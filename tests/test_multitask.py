@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import re
 
 import numpy as np
 import pytest
@@ -163,10 +164,14 @@ def test_dataset_errors_say_what_is_wrong(tmp_path):
 
 
 @pytest.mark.slow
-def test_official_multitask_checkpoint_evaluates(tmp_path, capsys):
+@pytest.mark.parametrize("layout", ["current", "released"])
+def test_official_multitask_checkpoint_evaluates(tmp_path, capsys, layout):
     """`evaluate task=mt30 model_size=... checkpoint=<official file>` as with the reference's evaluate.py: a state
-    dict in the official key format (current layout, with task embedding and action masks) loads and evaluates."""
+    dict in the official key format loads and evaluates. "current": the layout since Oct 2024, with task embedding
+    and action masks; "released": the Oct 2023 checkpoints' flat `_Qs.params.N` keys and no action masks (the code
+    of that time built them from the task set, outside the state dict)."""
     from tdmpc2.agent import TDMPC2
+    from tdmpc2.convert import _FLAT_NAMES
 
     cfg = parse_overrides(tiny_overrides(task="mt30"))
     _, spec = make_env(cfg)
@@ -176,7 +181,13 @@ def test_official_multitask_checkpoint_evaluates(tmp_path, capsys):
     official = {}
     for k, v in ours.items():
         if k == "action_masks":
-            official["_action_masks"] = v
+            if layout == "current":
+                official["_action_masks"] = v
+            continue
+        q = re.fullmatch(r"(target_)?Qs\.layers\.(\d+)\.(.+)", k)
+        if layout == "released" and q:
+            n = 4 * int(q[2]) + _FLAT_NAMES.index(q[3])
+            official[f"_{q[1] or ''}Qs.params.{n}"] = v
             continue
         prefix = next(p for p in renames if k.startswith(p))
         official[renames[prefix] + k[len(prefix):]] = v

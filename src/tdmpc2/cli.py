@@ -97,6 +97,10 @@ def _evaluate(args: list[str]) -> int:
     if ckpt.get("official") and not agent.model.multitask:
         # Official single-task checkpoints may carry an unused action-mask buffer (upstream PR #67).
         ckpt["agent"]["model"].pop("action_masks", None)
+    elif ckpt.get("official") and "action_masks" not in ckpt["agent"]["model"]:
+        # The released multitask checkpoints (Oct 2023) hold no masks: the code of that time kept them outside the
+        # state dict, built from the task set's action dims, which is what the new model holds (spec §3.3).
+        ckpt["agent"]["model"]["action_masks"] = agent.model.action_masks.detach().clone()
     ckpt_io.check_compatible(ckpt, cfg, agent.model)
     agent.model.load_state_dict(ckpt["agent"]["model"])
     if "scale" in ckpt["agent"]:

@@ -48,6 +48,7 @@ MODEL_SIZES: dict[int, dict[str, int]] = {
     48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
     317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
 }
+MT30_19_LATENT_DIM = 512  # the 19M model's latent size on mt30 (spec §1.3)
 
 # Keys the reference fills in at run time ("???" in its config.yaml). They are facts of the environment or of the
 # task set here, so setting them is an error with an explanation rather than a silent override.
@@ -550,8 +551,8 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
     size = values.get("model_size")  # a preset applies when model_size is given, not from an earlier base config
     if size is not None and size in MODEL_SIZES:
         preset = dict(MODEL_SIZES[size])
-        if values.get("task", base.task) == "mt30" and size == 19:
-            preset["latent_dim"] = 512
+        if size == 19 and "mt30" in (values.get("task", base.task), values.get("finetune_set", base.finetune_set)):
+            preset["latent_dim"] = MT30_19_LATENT_DIM
         preset.update({k: v for k, v in values.items() if k in preset})
         values = {**values, **preset}
     if T.is_task_set(values.get("task", base.task)) and "batch_size" not in values \
@@ -560,6 +561,15 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
         # batch_size=1024 is given (as its README's multitask command does). We follow the paper.
         values["batch_size"] = MULTITASK_BATCH_SIZE
     return validate(dataclasses.replace(base, **values))
+
+
+def mt30_latent(cfg: Config, task_set: str | None) -> Config:
+    """The reference's exception to the 19M preset for mt30 (spec §1.3): latent_dim 512 instead of 768. For
+    finetuning, whose set is known only once the checkpoint is read: ``cfg`` with that latent size when
+    ``task_set`` is mt30, the model size 19 and the latent size the preset's (an explicit other one is kept)."""
+    if task_set == "mt30" and cfg.model_size == 19 and cfg.latent_dim == MODEL_SIZES[19]["latent_dim"]:
+        return cfg.replace(latent_dim=MT30_19_LATENT_DIM)
+    return cfg
 
 
 def discount_for(cfg: Config, episode_length: int) -> float:

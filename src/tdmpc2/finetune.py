@@ -13,7 +13,7 @@ import torch
 
 from . import checkpoint as ckpt_io
 from . import tasks as T
-from .config import Config, ConfigError
+from .config import Config, ConfigError, mt30_latent
 
 _SET_BY_NUM_TASKS = {len(v): k for k, v in T.TASK_SETS.items()}
 
@@ -60,7 +60,7 @@ def resolve_finetune(cfg: Config) -> tuple[Config, dict | None]:
             if n != rows:
                 raise ConfigError(f"finetune_set={T.set_label(cfg.finetune_set)} has {n} tasks, but the checkpoint "
                                   f"{cfg.finetune} has {rows} task embeddings")
-            return _keep_termination_head(cfg, state), ckpt
+            return _keep_termination_head(mt30_latent(cfg, cfg.finetune_set), state), ckpt
         found = _SET_BY_NUM_TASKS.get(rows)
         if found is None:
             raise ConfigError(f"finetune={cfg.finetune}: cannot tell which task set it was trained on ({rows} task "
@@ -74,7 +74,7 @@ def resolve_finetune(cfg: Config) -> tuple[Config, dict | None]:
                                          new_label=f"finetune_set={T.set_label(cfg.finetune_set)}")
         raise ConfigError(f"finetune_set does not match the set the checkpoint was trained on ({T.set_label(found)}): "
                           f"{diff}")
-    return _keep_termination_head(cfg.replace(finetune_set=found), state), ckpt
+    return _keep_termination_head(mt30_latent(cfg.replace(finetune_set=found), found), state), ckpt
 
 
 def _keep_termination_head(cfg: Config, state: dict) -> Config:
