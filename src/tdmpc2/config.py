@@ -130,7 +130,8 @@ class Config:
     temperature: float = 0.5
     # ours: test-time regularization of the paper's appendix ("Test-Time Regularization for Offline RL"): planning
     # subtracts u_h = c * |avg_n q_n| * std_n q_n of the Q-ensemble at every step of a trajectory. 0: off (the
-    # paper's main results); the paper recommends c = 0.01 for offline multitask models
+    # paper's main results); in the paper's experiment c = 0.01 improved its 19M mt80 model most (and the paper
+    # expects it to carry over to other datasets)
     uncertainty_coef: float = 0.0
     uncertainty_train: bool = False  # also penalize when planning to collect data (default: evaluation only)
 
