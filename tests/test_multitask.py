@@ -314,3 +314,22 @@ def test_offline_training_stops_at_a_safe_point_and_resumes(dataset, tmp_path):
     result = second.train()
     assert not result.interrupted and result.num_updates == 20
     assert not torch.equal(initial["encoder.0.weight"], second.agent.model.state_dict()["encoder.0.weight"])
+
+
+@pytest.mark.slow
+def test_each_offline_evaluation_starts_from_new_initial_states(dataset, tmp_path, monkeypatch):
+    """As in the reference (whose env RNG runs on), each evaluation of a run sees other initial states; a resumed run
+    sees the same ones as an uninterrupted one (the seed comes from the run's seed and the iteration)."""
+    import tdmpc2.offline as offline
+    from tdmpc2.runs import eval_seed
+
+    seeds: list[int] = []
+    real = offline.evaluate_tasks
+
+    def recording(*args, **kwargs):
+        seeds.append(kwargs["seed"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(offline, "evaluate_tasks", recording)
+    OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path, seed=3))).train()
+    assert seeds == [eval_seed(3, i) for i in (0, 10, 20)] and len(set(seeds)) == 3

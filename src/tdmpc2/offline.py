@@ -30,7 +30,7 @@ from .envs import MissingExtraError, make_env
 from .envs.multitask import MultitaskEnv
 from .evaluation import evaluate_tasks, normalized_score
 from .logger import CountProgress, CSVLog, Logger, note_once
-from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, set_seed
+from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, eval_seed, set_seed
 from .stop import StopRequest
 
 DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
@@ -308,8 +308,8 @@ class OfflineTrainer:
         if self.cfg.eval_episodes == 0:
             return True
         video: list | None = [] if self.cfg.save_video else None  # the first episode of the first task
-        out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids, seed=self.cfg.seed,
-                             video=video, stop=stop)
+        out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids,
+                             seed=eval_seed(self.cfg.seed, step), video=video, stop=stop)
         if out["stopped"]:
             return False
         row: dict = {"iteration": step, "normalized_score": out["normalized_score"]}

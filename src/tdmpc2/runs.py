@@ -46,6 +46,13 @@ class NonFiniteError(RuntimeError):
     """A NaN or infinity from an environment (observation, reward, action) or in an update (loss, gradient)."""
 
 
+def eval_seed(seed: int, step: int) -> int:
+    """Seed of the evaluation at ``step`` of a run seeded ``seed`` (its episode e starts from seed + e): each
+    evaluation starts from new initial states, as the reference's, whose env RNG runs on, while a resumed run
+    evaluates on the same ones as an uninterrupted run."""
+    return int(np.random.SeedSequence([seed, 1_000_003, step]).generate_state(1)[0]) % 2**31
+
+
 def reset_seed(env_seed: int, k: int) -> int:
     """Seed of the ``k``-th reset (0-based) of the training env built with ``env_seed``. The first is
     ``env_seed`` itself (as before); every later one is derived from (env_seed, k) rather than continuing the env's

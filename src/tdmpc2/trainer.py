@@ -24,6 +24,7 @@ from .runs import (
     NonFiniteError,
     TrainResult,
     _metric_means,
+    eval_seed,
     nonfinite_parts,
     reset_seed,
     set_seed,
@@ -334,8 +335,7 @@ class OnlineTrainer:
         # Evaluation plans for one state, which resets the agent's (H, N, A) warm-start means: keep them for the
         # training envs, which are mid-episode when N > 1.
         warm_start = self.agent.plan_mean
-        # Seeded by the step, so a resumed run evaluates on the same initial states as an uninterrupted one.
-        seed = int(np.random.SeedSequence([self.cfg.seed, 1_000_003, step]).generate_state(1)[0]) % 2**31
+        seed = eval_seed(self.cfg.seed, step)
         # Planning draws from the global RNGs: a stop that cuts the evaluation short restores them, so the
         # checkpoint written next holds the state from before the evaluation and the resumed run, which evaluates
         # this step again, continues exactly as an uninterrupted one.
