@@ -552,7 +552,7 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
     size = values.get("model_size")  # a preset applies when model_size is given, not from an earlier base config
     if size is not None and size in MODEL_SIZES:
         preset = dict(MODEL_SIZES[size])
-        if size == 19 and "mt30" in (values.get("task", base.task), values.get("finetune_set", base.finetune_set)):
+        if any(_mt30_19m(values.get(k, getattr(base, k)), size) for k in ("task", "finetune_set")):
             preset["latent_dim"] = MT30_19_LATENT_DIM
         preset.update({k: v for k, v in values.items() if k in preset})
         values = {**values, **preset}
@@ -564,11 +564,16 @@ def parse_overrides(args: list[str] | tuple[str, ...] = (), base: Config | None 
     return validate(dataclasses.replace(base, **values))
 
 
+def _mt30_19m(task_set: str | None, model_size: int | None) -> bool:
+    """Whether the reference's exception to the 19M preset applies: the mt30 set at model_size 19 (spec §1.3)."""
+    return task_set == "mt30" and model_size == 19
+
+
 def mt30_latent(cfg: Config, task_set: str | None) -> Config:
     """The reference's exception to the 19M preset for mt30 (spec §1.3): latent_dim 512 instead of 768. For
     finetuning, whose set is known only once the checkpoint is read: ``cfg`` with that latent size when
     ``task_set`` is mt30, the model size 19 and the latent size the preset's (an explicit other one is kept)."""
-    if task_set == "mt30" and cfg.model_size == 19 and cfg.latent_dim == MODEL_SIZES[19]["latent_dim"]:
+    if _mt30_19m(task_set, cfg.model_size) and cfg.latent_dim == MODEL_SIZES[19]["latent_dim"]:
         return cfg.replace(latent_dim=MT30_19_LATENT_DIM)
     return cfg
 
