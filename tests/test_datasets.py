@@ -193,6 +193,60 @@ def test_export_cuts_episodes_into_rows_and_rolls_out_checkpoints(online_run, tm
     assert [s["kind"] for s in ds.meta["sources"]] == ["run", "rollouts"]
 
 
+def _stopped_run(tmp_path: Path) -> Path:
+    """A cartpole-swingup run folder as a stop and resume leave it: its buffer holds a whole episode (500 steps),
+    the 120 steps of the one the stop cut short (not terminated), then another whole one."""
+    run = tmp_path / "stopped-run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"task": "cartpole-swingup", "obs": "state"}))
+    buf = ReplayBuffer(2000, horizon=3, batch_size=2, store=run / "buffer")
+    g = torch.Generator().manual_seed(0)
+    for n in (501, 121, 501):
+        action = torch.rand(n, 1, generator=g) * 2 - 1
+        action[0] = float("nan")
+        buf.add({"obs": torch.randn(n, 5, generator=g), "action": action, "reward": torch.rand(n, generator=g),
+                 "terminated": torch.zeros(n)}, weight=1.0 if n == 501 else 120 / 500)
+    buf.flush()
+    return run
+
+
+def test_export_weighs_the_rows_of_an_episode_a_stop_cut_short(tmp_path, capsys):
+    """The cut episode's rows are drawn by their share of a whole row, as in the run's own buffer: whole rows 1,
+    the 120-step fragment 120/500 (whole rows of 500 steps), and with rows of 100 (99 steps) its short tail."""
+    run = _stopped_run(tmp_path)
+    out = tmp_path / "whole-rows"
+    D.export("mt30", out, runs=[run], progress=False)
+    ds = D.open_dataset(out)
+    assert ds.lens.tolist() == [501, 121, 501] and ds.weights.tolist() == [1.0, 120 / 500, 1.0]
+    assert ds.meta["weighted_rows"] == 1 and ds.meta["sources"][0]["cut_episodes"] == 1
+    assert main(["dataset", "info", str(out), "progress=false"]) == 0
+    assert "1 row(s) are parts of episodes a stopped run cut short" in capsys.readouterr().out
+    cfg = parse_overrides(tiny_overrides(task="mt30", data_dir=out, steps=1, eval_episodes=0, work_dir=tmp_path))
+    env, spec = make_env(cfg)
+    env.close()
+    assert D.load_buffer(cfg, spec)._weights.tolist() == [1.0, 120 / 500, 1.0]
+
+    cut = tmp_path / "rows-of-100"
+    D.export("mt30", cut, runs=[run], row_length=100, progress=False)
+    ds = D.open_dataset(cut)
+    whole = [100, 100, 100, 100, 100, 6]
+    assert ds.lens.tolist() == [*whole, 100, 22, *whole]
+    assert ds.weights.tolist() == [1.0] * 6 + [1.0, 21 / 99] + [1.0] * 6
+
+    # a broken weights file is refused before training
+    np.save(out / D.WEIGHTS_FILE, np.array([1.0, 0.0, 1.0]))
+    with pytest.raises(D.DatasetError, match=r"weights.npy.*weight 0\.0; sampling weights are in \(0, 1\]"):
+        D.open_dataset(out)
+    np.save(out / D.WEIGHTS_FILE, np.ones(2))
+    with pytest.raises(D.DatasetError, match=r"shape \(2,\), expected \(3,\)"):
+        D.open_dataset(out)
+
+
+def test_an_export_of_whole_episodes_writes_no_weights(exported):
+    assert not (exported / D.WEIGHTS_FILE).exists() and D.open_dataset(exported).weights.tolist() == [1.0, 1.0]
+    assert json.loads((exported / D.DATASET_META).read_text())["sources"][0]["cut_episodes"] == 0
+
+
 def test_info_summarises_a_good_dataset(exported, capsys):
     assert main(["dataset", "info", str(exported), "progress=false"]) == 0
     out = capsys.readouterr().out

@@ -81,10 +81,11 @@ class ReplayBuffer:
     @classmethod
     def from_storage(
         cls, data: dict[str, torch.Tensor], starts: np.ndarray, lens: np.ndarray, horizon: int, batch_size: int,
-        sampling: str = "trajectory", seed: int = 0,
+        sampling: str = "trajectory", seed: int = 0, weights: np.ndarray | None = None,
     ) -> ReplayBuffer:
         """A full buffer over row storage ``data`` ((R, ...) tensors, e.g. memory-mapped dataset files, adopted
-        as they are) holding E episodes at rows ``starts[i]:starts[i] + lens[i]``."""
+        as they are) holding E episodes at rows ``starts[i]:starts[i] + lens[i]``; ``weights`` (E,) in (0, 1]:
+        their "trajectory" sampling weights (see :meth:`add`; default: all whole)."""
         rows = int(next(iter(data.values())).shape[0])
         if any(int(v.shape[0]) != rows for v in data.values()):
             raise ValueError("all dataset tensors need the same number of rows")
@@ -94,7 +95,9 @@ class ReplayBuffer:
         buf._lens = np.asarray(lens, dtype=np.int64).copy()
         n = len(buf._starts)
         buf._ids = np.arange(n, dtype=np.int64)
-        buf._weights = np.ones(n, dtype=np.float64)
+        buf._weights = np.ones(n, dtype=np.float64) if weights is None else np.asarray(weights, np.float64).copy()
+        if buf._weights.shape != (n,) or not ((buf._weights > 0) & (buf._weights <= 1)).all():
+            raise ValueError(f"weights: expected {n} values in (0, 1]")
         buf.num_episodes, buf.num_rows_added, buf._cursor = n, int(buf._lens.sum()), rows
         return buf
 

@@ -13,6 +13,9 @@ A *dataset* is an episode store whose R rows are all used, episode after episode
 of the released data, spec §3.4), plus::
 
     episodes.npy      int64 (E, 3): first row, number of rows and task id of each episode
+    weights.npy       float64 (E,), optional: each episode's sampling weight in (0, 1]; only in exports whose runs
+                      were stopped and resumed: the part of an episode a stop cut short is drawn by its share of
+                      a whole row, as the run's own replay buffer drew it (absent: every row counts as whole)
     dataset.json      task set, its task names, padded dims, row length, counts and where the data came from
     check.json        the result of the full value check, with the size and mtime of every file it read
 
@@ -51,6 +54,7 @@ if TYPE_CHECKING:
 STORE_META = "store.json"
 DATASET_META = "dataset.json"
 INDEX_FILE = "episodes.npy"
+WEIGHTS_FILE = "weights.npy"
 CHECK_FILE = "check.json"
 DATASET_FORMAT = "tdmpc2-dataset"
 DATASET_VERSION = 1
@@ -499,13 +503,15 @@ def is_dataset(path: str | Path | None) -> bool:
 
 @dataclass
 class Dataset:
-    """An opened dataset: its store, ``dataset.json`` and ``episodes.npy`` (E, 3) = (first row, rows, task)."""
+    """An opened dataset: its store, ``dataset.json``, ``episodes.npy`` (E, 3) = (first row, rows, task) and the
+    sampling weights (E,) of ``weights.npy`` (all 1 without one)."""
 
     path: Path
     store: EpisodeStore
     meta: dict[str, Any]
     index: np.ndarray
     facts: SetFacts
+    weights: np.ndarray
 
     @property
     def starts(self) -> np.ndarray:
@@ -590,9 +596,23 @@ def open_dataset(path: str | Path, task_set: str | SetFacts | None = None) -> Da
                                     f"is not in task set {name} (ids 0..{len(facts.tasks) - 1})", len(bad)))
     elif not problems:
         problems.append(Problem(str(index_path), "index", None, None, "the dataset has no rows"))
+    weights = np.ones(len(index), np.float64)
+    weights_path = path / WEIGHTS_FILE
+    if weights_path.is_file():
+        w = np.load(weights_path)
+        if w.shape != (len(index),):
+            problems.append(Problem(str(weights_path), "weights", None, None, f"shape {w.shape}, expected "
+                                    f"({len(index)},): one weight per dataset row of {INDEX_FILE}"))
+        else:
+            bad = np.flatnonzero(~((w > 0) & (w <= 1)))
+            if len(bad):
+                problems.append(Problem(str(weights_path), "weights", int(bad[0]), None,
+                                        f"weight {float(w[bad[0]])!r}; sampling weights are in (0, 1]", len(bad)))
+            else:
+                weights = w.astype(np.float64)
     if problems:
         raise DatasetError(f"{path} is not a valid dataset of task set {name}", problems)
-    return Dataset(path, store, meta, index.astype(np.int64), facts)
+    return Dataset(path, store, meta, index.astype(np.int64), facts, weights)
 
 
 def _episode_blocks(lens: np.ndarray, limit: int = BLOCK_ROWS) -> list[tuple[int, int]]:
@@ -639,7 +659,8 @@ def check_dataset(ds: Dataset, progress: bool = False) -> DatasetCheck:
 
 
 def _file_stamps(path: Path) -> dict[str, list[int]]:
-    names = [*sorted(p.name for p in path.iterdir() if p.suffix == ".bin"), STORE_META, INDEX_FILE, DATASET_META]
+    names = [*sorted(p.name for p in path.iterdir() if p.suffix == ".bin"), STORE_META, INDEX_FILE, WEIGHTS_FILE,
+             DATASET_META]
     return {n: [(path / n).stat().st_size, (path / n).stat().st_mtime_ns] for n in names if (path / n).is_file()}
 
 
@@ -691,8 +712,9 @@ def load_buffer(cfg: Config, spec: EnvSpec, max_rows: int | None = None) -> Repl
         raise DatasetError(f"{ds.path}: max_rows={max_rows} leaves no dataset rows to train on")
     rows = int(ds.starts[n_ep - 1] + ds.lens[n_ep - 1])
     data = {k: ds.store.tensor(k, rows) for k in FIELDS}
+    weights = None if (ds.weights == 1).all() else ds.weights[:n_ep]
     return ReplayBuffer.from_storage(data, ds.starts[:n_ep], ds.lens[:n_ep], cfg.horizon, cfg.batch_size,
-                                     sampling=cfg.buffer_sampling, seed=cfg.seed)
+                                     sampling=cfg.buffer_sampling, seed=cfg.seed, weights=weights)
 
 
 def describe_source(data_dir: str | Path | None) -> str:
@@ -725,6 +747,7 @@ class DatasetWriter:
         self._files: dict[str, IO[bytes]] = {}
         self._dtypes: dict[str, np.dtype] = {}
         self._index: list[np.ndarray] = []
+        self._weights: list[np.ndarray] = []
         self.rows = 0
         self.episodes = 0
 
@@ -734,10 +757,15 @@ class DatasetWriter:
         self._dtypes.update(terminated=np.dtype(np.uint8), task=np.dtype(np.int16), row_episode=np.dtype(np.int64))
         self._files = {k: open(self.tmp / f"{k}.bin", "wb") for k in self._dtypes}  # closed in close()
 
-    def add(self, data: Mapping[str, np.ndarray], lens: np.ndarray, file: str, first_row: int = 0) -> None:
+    def add(self, data: Mapping[str, np.ndarray], lens: np.ndarray, file: str, first_row: int = 0,
+            weights: np.ndarray | None = None) -> None:
         """Append whole episodes: (R, ...) arrays (``terminated`` optional: zeros) with ``lens`` rows each; ``file``
-        and ``first_row`` name where they came from in problem messages."""
+        and ``first_row`` name where they came from in problem messages; ``weights`` (E,): their sampling
+        weights in (0, 1] (default 1: whole rows)."""
         lens = np.asarray(lens, np.int64)
+        w = np.ones(len(lens), np.float64) if weights is None else np.asarray(weights, np.float64)
+        if w.shape != lens.shape or not ((w > 0) & (w <= 1)).all():
+            raise ValueError(f"weights: expected {len(lens)} values in (0, 1]")
         if not self.check.block(file, data, lens, first_row):
             return  # unusable block: nothing to write (close() reports why)
         if not self._files:
@@ -756,6 +784,7 @@ class DatasetWriter:
             np.ascontiguousarray(values[k], dtype=self._dtypes[k]).tofile(f)
         task0 = np.asarray(data["task"], np.int64)[starts] if n_rows else np.zeros(0, np.int64)
         self._index.append(np.stack([starts + self.rows, lens, task0], axis=1))
+        self._weights.append(w)
         self.rows += n_rows
         self.episodes += len(lens)
 
@@ -780,6 +809,10 @@ class DatasetWriter:
             raise DatasetError("no episodes to write; nothing was written")
         f = self.facts
         np.save(self.tmp / INDEX_FILE, np.concatenate(self._index))
+        weights = np.concatenate(self._weights)
+        cut = int((weights < 1).sum())
+        if cut:  # written only where needed: a dataset of whole rows is the plain layout of every earlier version
+            np.save(self.tmp / WEIGHTS_FILE, weights)
         store = {"capacity": self.rows,
                  "fields": {k: [str(d), list(self._shape(k))] for k, d in self._dtypes.items()}}
         (self.tmp / STORE_META).write_text(json.dumps(store, indent=1) + "\n")
@@ -787,7 +820,7 @@ class DatasetWriter:
                 "obs_dim": f.obs_dim, "action_dim": f.action_dim, "row_length": f.row_length,
                 "rows": self.episodes, "steps": self.rows,
                 "episodes_per_task": {f.tasks[i]: int(c) for i, c in enumerate(self.check.episodes_per_task) if c},
-                "sources": sources}
+                "weighted_rows": cut, "sources": sources}
         (self.tmp / DATASET_META).write_text(json.dumps(meta, indent=1) + "\n")
         _write_stamp(self.tmp, self.check)
         if self.out.exists():
@@ -865,6 +898,7 @@ class _Exporter:
         self.writer, self.row_length = writer, row_length
         self.facts = writer.facts
         self._pending: list[dict[str, np.ndarray]] = []
+        self._pending_weights: list[float] = []
         self._rows = 0
         self._first = 0
         self.file = ""
@@ -886,10 +920,16 @@ class _Exporter:
         self.file, self.tid, self.source_rows, self._first = file, tid, 0, 0
         return tid
 
-    def episode(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, terminated: np.ndarray) -> None:
-        """One episode of T+1 rows in the buffer's layout (row 0: first observation, dummy action/reward)."""
+    def episode(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, terminated: np.ndarray,
+                cut_of: int | None = None) -> None:
+        """One episode of T+1 rows in the buffer's layout (row 0: first observation, dummy action/reward).
+        ``cut_of``: the episode was cut short by a stop and a whole one has this many steps; its rows then weigh
+        their steps / those of a whole row (a whole row: ``row_length - 1`` steps, or a whole episode's)."""
         f = self.facts
         n = len(obs)
+        full = None
+        if cut_of is not None:
+            full = cut_of if self.row_length is None else min(cut_of, self.row_length - 1)
         pad_obs = np.zeros((n, f.obs_dim), np.float32)
         pad_obs[:, :obs.shape[1]] = obs
         pad_act = np.zeros((n, f.action_dim), np.float32)
@@ -902,6 +942,7 @@ class _Exporter:
             # step 0 of a dataset row: its action/reward are dummies; zeros (not the buffer's NaN) keep them clean
             seg["action"][0], seg["reward"][0], seg["terminated"][0] = 0.0, 0.0, 0.0
             self._pending.append(seg)
+            self._pending_weights.append(1.0 if full is None else min(1.0, max(e - s - 1, 1) / full))
             self._rows += e - s
             self.source_rows += 1
         if self._rows >= BLOCK_ROWS:
@@ -912,9 +953,9 @@ class _Exporter:
             return
         lens = np.array([len(p["obs"]) for p in self._pending], np.int64)
         data = {k: np.concatenate([p[k] for p in self._pending]) for k in self._pending[0]}
-        self.writer.add(data, lens, self.file, self._first)
+        self.writer.add(data, lens, self.file, self._first, np.asarray(self._pending_weights))
         self._first += len(lens)
-        self._pending, self._rows = [], 0
+        self._pending, self._pending_weights, self._rows = [], [], 0
 
 
 def _run_config(run: Path) -> tuple[Path, dict[str, Any]]:
@@ -950,12 +991,29 @@ def export_run(ex: _Exporter, run: Path) -> dict[str, Any]:
             raise DatasetError(f"{store_dir}: field {k} missing or not state-shaped ({store.fields.get(k)})")
     ex.start(str(store_dir), task, store.fields["obs"][1][0], store.fields["action"][1][0])
     episodes = store.run_episodes()
+    length = _episode_length(task, episodes)
+    cut = 0
     for s, n in episodes.tolist():
+        term = store.read("terminated", s, s + n)
+        # As the trainer decides it (ReplayBuffer.infer_cut_weights): shorter than a whole episode and not ended
+        # by termination, so a stop cut it short, and the resumed run began a new episode.
+        is_cut = length is not None and n - 1 < length and not term[-1] > 0
+        cut += is_cut
         ex.episode(store.read("obs", s, s + n), store.read("action", s, s + n), store.read("reward", s, s + n),
-                   store.read("terminated", s, s + n))
+                   term, cut_of=length if is_cut else None)
     rows = ex.source_rows
     ex.flush()
-    return {"kind": "run", "path": str(run.resolve()), "task": task, "episodes": len(episodes), "rows": rows}
+    return {"kind": "run", "path": str(run.resolve()), "task": task, "episodes": len(episodes), "rows": rows,
+            "cut_episodes": cut}
+
+
+def _episode_length(task: str, episodes: np.ndarray) -> int | None:
+    """Steps of a whole episode of a run's task: the paper's tasks' known length, else the longest stored
+    episode's (a run's episodes end by termination or at the task's time limit). None: the run stored none."""
+    facts = T.static_task_facts(task)
+    if facts is not None:
+        return facts[2]
+    return int(episodes[:, 1].max()) - 1 if len(episodes) else None
 
 
 def export_rollouts(ex: _Exporter, ckpt_path: Path, episodes: int, seed: int, explore: bool,
@@ -1054,6 +1112,10 @@ def info(path: str | Path, task_set: str | None = None, progress: bool = True) -
         head = (f"{path}: dataset (episode store, memory-mapped in training), {ds.rows:,} steps in "
                 f"{len(ds.index):,} rows; made from " + ", ".join(
                     f"{s.get('kind')} {s.get('path')}" for s in ds.meta.get("sources", [])))
+        cut = int((ds.weights < 1).sum())
+        if cut:
+            head += (f"\n{cut:,} row(s) are parts of episodes a stopped run cut short; sampling draws each by its "
+                     f"share of a whole row (mean weight {ds.weights[ds.weights < 1].mean():.2f}, {WEIGHTS_FILE})")
         return head + "\n" + check.summary(), check.ok
     if path.is_dir() and (path / STORE_META).is_file():
         raise DatasetError(f"{path} is a replay buffer store, not a dataset: turn its run into one with "
