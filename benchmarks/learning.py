@@ -296,6 +296,7 @@ def parity_rows(out: Path) -> list[dict]:
                 lines = (run_dir / "machine.jsonl").read_text().splitlines()
                 machine = json.loads(lines[-1]) if lines else None
             rows.append({"task": task, "model_size": model_size, "obs": obs, "seed": seed, "metric": metric,
+                         "dir": run_dir,
                          "evals": evals, "final": ours[seed], "final_episodes": final[1] if final else None,
                          "frames": frames, "published": published, "elapsed": elapsed,
                          "speed": run_speed(run_dir), "machine": machine, "started": bool(evals)})
@@ -342,12 +343,15 @@ def parity_report(args: argparse.Namespace) -> None:
         speed = f"{r['speed']:.1f}" if r["speed"] else "-"
         table.append(f"| {r['task']} | {r['obs']} | {r['model_size']} | {r['seed']} | {_fmt(m, r['final'])} | "
                      f"{r['frames']:,} | {pub} | {threshold} | {result} | {wall} | {speed} |")
-    figures = []
+    figures, signals = [], []
     for task, obs in dict.fromkeys((t, o) for t, _, o in PANEL):
         name = task + ("-rgb" if obs == "rgb" else "")
         path = plots / f"{name}.png"
-        if _plot_parity(task, obs, [r for r in rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]], path):
+        ran = [r for r in rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]]
+        if _plot_parity(task, obs, ran, path):
             figures.append(f"![{name}]({rel(path)})")
+        if _plot_signals(name, ran, plots / f"{name}-signals.png"):
+            signals.append(f"![{name} training signals]({rel(plots / f'{name}-signals.png')})")
     machines = sorted({r["machine"]["cpu"] + f", {r['machine']['cores']} cores"
                        + (f", {'/'.join(r['machine']['isa'])}" if r["machine"].get("isa") else "")
                        for r in rows if r["machine"]})
@@ -357,6 +361,7 @@ def parity_report(args: argparse.Namespace) -> None:
         commands.append(f"OMP_NUM_THREADS=1 python benchmarks/learning.py parity {entry} --seeds 1")
     example = " ".join(["tdmpc2", *parity_command("cartpole-swingup", 1, "state", 1, out)[3:]])
     text = PAGE.format(table="\n".join(table), figures="\n\n".join(figures) or "(no runs yet)",
+                       signals="\n\n".join(signals) or "(no runs yet)",
                        machines="; ".join(machines) or "-", commands="\n".join(commands), example=example,
                        protocol=" ".join(PARITY_PROTOCOL))
     page.parent.mkdir(parents=True, exist_ok=True)
@@ -390,6 +395,16 @@ Ours (black: model_size=1; red: model_size=5) over the published TD-MPC2 seeds (
 runs) and, where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
 
 {figures}
+
+## Training signals
+
+What each run logged per training episode (`train.csv`), against environment frames: the training episode's
+return (with exploration noise), the world model's losses (each a mean over the horizon, weighted by rho^t), the
+policy's entropy term (`pi_scaled_entropy`: the one the loss uses, see `entropy=` in the README) and the running
+Q scale (the 5th-95th percentile range of Q that divides the policy objective). The first point after the
+2,500 seed steps averages the 2,500 pretraining updates.
+
+{signals}
 
 ## Reproduce
 
@@ -436,6 +451,47 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
     ax.set_xlim(0, 205_000)
     _save(plt, fig, ax, task + (" (pixels)" if obs == "rgb" else ""),
           "success rate" if metric == "success" else "episode return", path)
+    return True
+
+
+SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "consistency loss"),
+           ("reward_loss", "reward loss"), ("value_loss", "value loss"),
+           ("pi_scaled_entropy", "policy entropy term"), ("pi_scale", "Q scale"))
+
+
+def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
+    """One panel per training signal (SIGNALS) with every run of a task; False when there is nothing to draw."""
+    runs = []
+    for r in rows:
+        train = r["dir"] / "train.csv"
+        if train.is_file():
+            with open(train) as f:
+                runs.append((r, list(csv.DictReader(f))))
+    runs = [(r, log) for r, log in runs if log]
+    if not runs:
+        return False
+    plt = _pyplot()
+    if plt is None:
+        return False
+    fig, axes = plt.subplots(2, 3, figsize=(11, 5.5))
+    for ax, (key, label) in zip(axes.flat, SIGNALS, strict=True):
+        for r, log in runs:
+            pts = [(int(float(x["step"])), float(x[key])) for x in log
+                   if x.get(key) not in (None, "") and float(x.get("num_updates") or 1) > 0]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), color="black" if r["model_size"] == 1 else "tab:red", lw=1,
+                        label=f"model_size={r['model_size']}, seed {r['seed']}")
+        ax.set_title(label, fontsize=9)
+        ax.tick_params(labelsize=7)
+        if key.endswith("_loss"):
+            ax.set_yscale("log")
+    axes.flat[0].legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("environment frames", fontsize=8)
+    fig.suptitle(f"{name}: training signals", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
     return True
 
 

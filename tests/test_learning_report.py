@@ -128,3 +128,17 @@ def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, 
     assert [c[4] for c in ran] == ["task=reacher-easy"]
     assert "complete (evaluated at 100,000 frames), skipped" in capsys.readouterr().out
     assert not (tmp_path / "cartpole-swingup" / "1" / "1" / "machine.jsonl").exists()
+
+
+def test_signals_figure_draws_each_runs_training_log(learning, tmp_path):
+    pytest.importorskip("matplotlib")
+    run = tmp_path / "walker-run" / "1" / "1"
+    keys = [k for k, _ in learning.SIGNALS]
+    _write(run / "train.csv", "step,num_updates," + ",".join(keys) + "\n"
+           + "\n".join(f"{5000 + 1000 * i},{2500 + 500 * i}," + ",".join(str(0.1 * (i + 1)) for _ in keys)
+                       for i in range(4)) + "\n")
+    row = {"dir": run, "model_size": 1, "seed": 1}
+    path = tmp_path / "walker-run-signals.png"
+    assert learning._plot_signals("walker-run", [row], path) and path.stat().st_size > 0
+    assert not learning._plot_signals("walker-run", [{**row, "dir": tmp_path / "none"}], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
