@@ -400,9 +400,10 @@ runs) and, where published, SAC (green) and DreamerV3 (purple). The published cu
 
 What each run logged per training episode (`train.csv`), against environment frames: the training episode's
 return (with exploration noise), the world model's losses (each a mean over the horizon, weighted by rho^t), the
-policy's entropy term (`pi_scaled_entropy`: the one the loss uses, see `entropy=` in the README) and the running
-Q scale (the 5th-95th percentile range of Q that divides the policy objective). The first point after the
-2,500 seed steps averages the 2,500 pretraining updates.
+policy's entropy term (`pi_scaled_entropy`: the one the loss uses, see `entropy=` in the README), the running
+Q scale (the 5th-95th percentile range of Q that divides the policy objective), and the policy prior's spread:
+its mean log_std (at most `log_std_max` = 2) and the share of its sampled actions within 1% of the bounds. The
+first point after the 2,500 seed steps averages the 2,500 pretraining updates.
 
 {signals}
 
@@ -456,7 +457,8 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
 
 SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "consistency loss"),
            ("reward_loss", "reward loss"), ("value_loss", "value loss"),
-           ("pi_scaled_entropy", "policy entropy term"), ("pi_scale", "Q scale"))
+           ("pi_scaled_entropy", "policy entropy term"), ("pi_scale", "Q scale"),
+           ("pi_log_std", "policy prior: mean log_std"), ("pi_saturation", "policy prior: share of actions at +-1"))
 
 
 def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
@@ -473,8 +475,11 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
     plt = _pyplot()
     if plt is None:
         return False
-    fig, axes = plt.subplots(2, 3, figsize=(11, 5.5))
+    fig, axes = plt.subplots(2, 4, figsize=(14, 5.5))
     for ax, (key, label) in zip(axes.flat, SIGNALS, strict=True):
+        if not any(log[-1].get(key) not in (None, "") for _, log in runs):
+            ax.text(0.5, 0.5, "not logged by these runs\n(versions before it was added)", ha="center", va="center",
+                    fontsize=8, transform=ax.transAxes)
         for r, log in runs:
             pts = [(int(float(x["step"])), float(x[key])) for x in log
                    if x.get(key) not in (None, "") and float(x.get("num_updates") or 1) > 0]

@@ -517,7 +517,21 @@ def test_policy_loss_scale_and_entropy_term_match_hand_formulas():
     assert metrics["pi_loss"].item() == pytest.approx(want, rel=1e-5) and not metrics["pi_loss"].requires_grad
     assert metrics["pi_entropy"].item() == pytest.approx(ref_info["entropy"].mean().item(), rel=1e-6)
     assert metrics["pi_scaled_entropy"].item() == pytest.approx(se.mean().item(), rel=1e-6)
-    assert set(metrics) == {"pi_loss", "pi_entropy", "pi_scaled_entropy"}
+    assert metrics["pi_log_std"].item() == pytest.approx(ref_info["log_std"].mean().item(), rel=1e-6)
+    assert metrics["pi_saturation"].item() == pytest.approx((a.abs() > 0.99).float().mean().item(), abs=1e-7)
+    assert set(metrics) == {"pi_loss", "pi_entropy", "pi_scaled_entropy", "pi_log_std", "pi_saturation"}
+
+
+def test_policy_spread_metrics_count_only_the_tasks_own_action_dims():
+    """In multitask the masked dims (action exactly 0, log_std 0) are left out of pi_log_std and pi_saturation."""
+    agent = make()
+    action = torch.tensor([[[0.995, -0.5, 0.0]], [[-1.0, 0.2, 0.0]]])  # (H+1=2, B=1, A=3), dim 2 masked
+    log_std = torch.tensor([[[1.0, -1.0, 0.0]], [[2.0, 0.0, 0.0]]])
+    info = {"action": action, "log_std": log_std, "entropy": torch.zeros(2, 1, 1),
+            "scaled_entropy": torch.zeros(2, 1, 1)}
+    agent._rho = torch.ones(2)
+    _, metrics = agent._pi_objective(torch.zeros(2, 1, 1), info, torch.ones(1))
+    assert metrics["pi_log_std"].item() == pytest.approx(0.5) and metrics["pi_saturation"].item() == 0.5
 
 
 def test_task_discount_per_row_or_the_single_float():

@@ -434,11 +434,11 @@ class TDMPC2:
         self, zs: torch.Tensor, task: torch.Tensor | None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The policy's actions at zs (H+1, B, L) and their Q (H+1, B, 1), float32 (avg of two random Qs, weights
-        detached); returns Q and the policy's info (entropies)."""
+        detached); returns Q and the policy's info (entropies, log_std) with its sampled ``action``."""
         with self._autocast:
             action, info = self.model.pi(zs, task)
             q = self.model.q_value(zs, action, task, reduce="avg", detach=True).float()
-        return q, info
+        return q, {**info, "action": action}
 
     def _pi_objective(
         self, q: torch.Tensor, info: dict[str, torch.Tensor], scale: torch.Tensor
@@ -447,10 +447,17 @@ class TDMPC2:
         q = q / scale
         per_step = -(self.cfg.entropy_coef * info["scaled_entropy"] + q).mean(dim=(1, 2))  # (H+1,)
         pi_loss = (per_step * self._rho).mean()
+        # Diagnostics of the prior's spread, over the task's own action dims (a masked dim's action is exactly 0):
+        # its mean log_std (bounded by log_std_max) and the share of sampled actions within 1% of the bounds.
+        action = info["action"].detach().float()
+        active = action.ne(0).float()
+        n_active = active.sum().clamp(min=1.0)
         metrics = {
             "pi_loss": pi_loss.detach(),
             "pi_entropy": info["entropy"].mean().detach(),
             "pi_scaled_entropy": info["scaled_entropy"].mean().detach(),
+            "pi_log_std": (info["log_std"].detach() * active).sum() / n_active,
+            "pi_saturation": ((action.abs() > 0.99).float() * active).sum() / n_active,
         }
         return pi_loss, metrics
 
