@@ -402,8 +402,9 @@ What each run logged per training episode (`train.csv`), against environment fra
 return (with exploration noise), the world model's losses (each a mean over the horizon, weighted by rho^t), the
 policy's entropy term (`pi_scaled_entropy`: the one the loss uses, see `entropy=` in the README), the running
 Q scale (the 5th-95th percentile range of Q that divides the policy objective), and the policy prior's spread:
-its mean log_std (at most `log_std_max` = 2) and the share of its sampled actions within 1% of the bounds. The
-first point after the 2,500 seed steps averages the 2,500 pretraining updates.
+its mean log_std (at most `log_std_max` = 2) and the share of its sampled actions within 1% of the bounds, and
+the planner's final std at the first step (between `min_std` = 0.05 and `max_std` = 2; the scale of the
+exploration noise). The first point after the 2,500 seed steps averages the 2,500 pretraining updates.
 
 {signals}
 
@@ -458,7 +459,8 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
 SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "consistency loss"),
            ("reward_loss", "reward loss"), ("value_loss", "value loss"),
            ("pi_scaled_entropy", "policy entropy term"), ("pi_scale", "Q scale"),
-           ("pi_log_std", "policy prior: mean log_std"), ("pi_saturation", "policy prior: share of actions at +-1"))
+           ("pi_log_std", "policy prior: mean log_std"), ("pi_saturation", "policy prior: share of actions at +-1"),
+           ("plan_std", "planner: final std of the first action"))
 
 
 def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
@@ -475,7 +477,7 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
     plt = _pyplot()
     if plt is None:
         return False
-    fig, axes = plt.subplots(2, 4, figsize=(14, 5.5))
+    fig, axes = plt.subplots(3, 3, figsize=(11, 8))
     for ax, (key, label) in zip(axes.flat, SIGNALS, strict=True):
         if not any(log[-1].get(key) not in (None, "") for _, log in runs):
             ax.text(0.5, 0.5, "not logged by these runs\n(versions before it was added)", ha="center", va="center",
@@ -491,7 +493,7 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
         if key.endswith("_loss"):
             ax.set_yscale("log")
     axes.flat[0].legend(fontsize=7)
-    for ax in axes[1]:
+    for ax in axes[-1]:
         ax.set_xlabel("environment frames", fontsize=8)
     fig.suptitle(f"{name}: training signals", fontsize=10)
     fig.tight_layout()

@@ -51,7 +51,7 @@ def test_warm_start_is_the_previous_mean_shifted_by_one_step_per_row():
     model = QuadraticModel(torch.tensor([0.9]))  # the optimum is far from every start: the start must win
     prev = torch.tensor([[0.1, 0.2, 0.3], [0.5, -0.6, 0.7], [-0.7, 0.4, -0.2]]).unsqueeze(-1)  # (H=3, N=3, A=1)
     t0 = torch.tensor([True, False, False])
-    action, mean = planner.plan(model, torch.zeros(3, 4), prev, t0, 0.99, eval_mode=True)
+    action, mean, _ = planner.plan(model, torch.zeros(3, 4), prev, t0, 0.99, eval_mode=True)
     expected = torch.tensor([[0.0, -0.6, 0.7], [0.0, 0.4, -0.2], [0.0, 0.0, 0.0]]).unsqueeze(-1)
     torch.testing.assert_close(mean, expected, atol=1e-4, rtol=0)
     torch.testing.assert_close(action, expected[0], atol=1e-4, rtol=0)
@@ -67,7 +67,7 @@ def test_planner_reaches_known_optimum_from_a_warm_start_only():
     target = torch.tensor([0.8])
     model = QuadraticModel(target)
     prev = torch.full((2, 2, 1), 0.8)
-    _, mean = planner.plan(model, torch.zeros(2, 4), prev, torch.tensor([False, True]), 0.99, eval_mode=True)
+    _, mean, _ = planner.plan(model, torch.zeros(2, 4), prev, torch.tensor([False, True]), 0.99, eval_mode=True)
     assert (mean[0, 0] - 0.8).abs().item() < 0.06
     assert mean[0, 1].abs().item() < 0.3
 
@@ -85,7 +85,8 @@ def test_task_masks_zero_padded_action_dims_in_planning():
     prev = torch.full((3, 2, 2), 0.3)  # a warm start that is non-zero in the padded dim too
     t0 = torch.tensor([False, False])
     for eval_mode in (True, False):
-        action, mean = planner.plan(model, torch.zeros(2, 4), prev, t0, 0.99, task=task, eval_mode=eval_mode)
+        action, mean, std = planner.plan(model, torch.zeros(2, 4), prev, t0, 0.99, task=task, eval_mode=eval_mode)
+        assert torch.all(std[0, 1] == 0) and std[1, 1].item() > 0, eval_mode  # masked dims: no spread
         assert torch.all(action[0, 1] == 0) and torch.all(mean[:, 0, 1] == 0), eval_mode
         assert action[1, 1].item() != 0 and mean[0, 1, 1].item() < 0, eval_mode  # pulled from 0.3 towards -0.7
 

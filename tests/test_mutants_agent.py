@@ -908,3 +908,35 @@ def test_warm_up_leaves_no_trace(compiled):
             for key, v in s.items():
                 torch.testing.assert_close(after[name]["state"][k][key], v, rtol=0, atol=0)
     assert all(p.grad is None for p in agent.model.parameters()) and not agent.model.training
+
+
+def test_plan_stats_average_the_training_plans_first_step_std_and_reset():
+    """plan_std: the mean over training planning calls of the final first-step std (over envs and active dims);
+    evaluation calls do not count; reading resets; in multitask a task's padded dims are left out."""
+    agent = make()
+    stds = []
+    plan = agent._plan_fn
+
+    def recording(*args):
+        out = plan(*args)
+        if not args[6]:  # the noise-free flag: evaluation calls are not recorded
+            stds.append(out[2])
+        return out
+
+    agent._plan_fn = recording
+    obs = torch.randn(3, OBS)
+    assert agent.plan_stats() == {}
+    agent.act(obs, t0=True)
+    agent.act(obs, t0=False)
+    agent.act(obs[:1], t0=True, eval_mode=True)
+    stats = agent.plan_stats()
+    assert len(stds) == 2 and stats["plan_std"] == pytest.approx(torch.stack(stds).mean().item(), rel=1e-5)
+    assert agent.cfg.min_std <= stats["plan_std"] <= agent.cfg.max_std and agent.plan_stats() == {}
+
+    mt = make(MT_SPEC)
+    plan, out = mt._plan_fn, []
+    mt._plan_fn = lambda *args: out.append(plan(*args)) or out[-1]
+    mt.act(torch.randn(2, OBS), t0=True, task=torch.tensor([1, 1]))  # task b: action dim 1 only
+    std = out[0][2]
+    assert (std[:, 1] == 0).all() and (std[:, 0] > 0).all()
+    assert mt.plan_stats()["plan_std"] == pytest.approx(std[:, 0].mean().item(), rel=1e-5)  # the padded dim left out

@@ -45,9 +45,10 @@ def test_planner_finds_known_optimum():
     target = torch.tensor([0.6, -0.3])
     model, planner = QuadraticModel(target), make_planner()
     z = torch.zeros(3, 4)
-    action, mean = planner.plan(model, z, torch.zeros(3, 3, 2), torch.ones(3, dtype=torch.bool), 0.99,
+    action, mean, std = planner.plan(model, z, torch.zeros(3, 3, 2), torch.ones(3, dtype=torch.bool), 0.99,
                                 eval_mode=True)
-    assert action.shape == (3, 2) and mean.shape == (3, 3, 2)
+    assert action.shape == (3, 2) and mean.shape == (3, 3, 2) and std.shape == (3, 2)
+    assert (std >= planner.min_std).all() and (std <= planner.max_std).all()
     assert torch.allclose(action, target.expand(3, 2), atol=0.08)
     assert torch.allclose(mean, target.expand(3, 3, 2), atol=0.05)
 
@@ -56,8 +57,8 @@ def test_actions_in_bounds_and_training_noise():
     torch.manual_seed(0)
     model, planner = QuadraticModel(torch.tensor([5.0, -5.0])), make_planner()  # optimum outside the box
     z = torch.zeros(64, 4)
-    a_eval, _ = planner.plan(model, z, torch.zeros(3, 64, 2), torch.ones(64, dtype=torch.bool), 0.99, eval_mode=True)
-    a_train, _ = planner.plan(model, z, torch.zeros(3, 64, 2), torch.ones(64, dtype=torch.bool), 0.99)
+    a_eval, _, _ = planner.plan(model, z, torch.zeros(3, 64, 2), torch.ones(64, dtype=torch.bool), 0.99, eval_mode=True)
+    a_train, _, _ = planner.plan(model, z, torch.zeros(3, 64, 2), torch.ones(64, dtype=torch.bool), 0.99)
     assert a_eval.abs().max() <= 1 and a_train.abs().max() <= 1
     assert torch.allclose(a_eval, torch.tensor([1.0, -1.0]).expand(64, 2), atol=0.05)
 

@@ -29,6 +29,11 @@ def rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def cfg_std_bounds(x: float) -> bool:
+    """Within the planner's [min_std, max_std] = [0.05, 2] (the paper's values)."""
+    return 0.05 <= x <= 2.0
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     work = tmp_path_factory.mktemp("run")
@@ -54,6 +59,9 @@ def test_training_runs_updates_and_changes_weights(trained):
     assert len(train_rows) == 2 and float(train_rows[-1]["total_loss"]) > 0
     for key in ("consistency_loss", "reward_loss", "value_loss", "grad_norm", "pi_loss", "agent_steps_per_second"):
         assert key in train_rows[-1]
+    # diagnostics: the planner's spread only once it plans (the first episode is random), the prior's spread
+    assert train_rows[0]["plan_std"] == "" and cfg_std_bounds(float(train_rows[-1]["plan_std"]))
+    assert -10 <= float(train_rows[-1]["pi_log_std"]) <= 2 and 0 <= float(train_rows[-1]["pi_saturation"]) <= 1
     assert (work / "config.json").is_file() and (work / "models" / "final.pt").is_file()
 
 

@@ -150,8 +150,8 @@ def test_zero_coef_plans_exactly_as_before(monkeypatch, episodic):
             torch.manual_seed(7)
             results[name, eval_mode] = mppi.plan(*args, eval_mode=eval_mode)
     for eval_mode in (True, False):
-        (a_new, m_new), (a_old, m_old) = results["new", eval_mode], results["old", eval_mode]
-        assert torch.equal(a_new, a_old) and torch.equal(m_new, m_old)
+        new, old = results["new", eval_mode], results["old", eval_mode]
+        assert all(torch.equal(x, y) for x, y in zip(new, old, strict=True))
 
 
 def _disagreeing_high_region(a):
@@ -166,7 +166,7 @@ def test_larger_coef_prefers_agreeing_members():
     first, means = [], []
     for c in (0.0, 0.01, 0.02, 0.025, 0.3):
         torch.manual_seed(0)
-        action, mean = planner(num_samples=256, num_elites=32, iterations=6, num_pi_trajs=0,
+        action, mean, _ = planner(num_samples=256, num_elites=32, iterations=6, num_pi_trajs=0,
                                uncertainty_coef=c).plan(stub, z, prev, t0, 0.99, eval_mode=True)
         first.append(action.mean().item())
         means.append(mean[0].mean().item())

@@ -171,9 +171,9 @@ def test_one_batched_plan_per_vector_step_with_per_env_warm_starts(tmp_path):
         return act(obs, t0=t0, eval_mode=eval_mode, task=task)
 
     def recording_plan(model, z, prev_mean, t0, *args):
-        action, mean = plan(model, z, prev_mean, t0, *args)
+        action, mean, std = plan(model, z, prev_mean, t0, *args)
         plans.append((z.shape[0], prev_mean.clone(), mean.clone()))
-        return action, mean
+        return action, mean, std
 
     agent.act, agent._plan_fn = recording_act, recording_plan
     trainer.train()

@@ -102,7 +102,7 @@ class MPPI:
         task: torch.Tensor | None = None,
         eval_mode: bool = False,
         evaluating: bool | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Plan one action per state.
 
         Args:
@@ -114,7 +114,8 @@ class MPPI:
                 ``uncertainty_train``); None: the same as ``eval_mode`` (the agent passes it apart, since evaluation
                 with ``eval_noise=true`` plans with noise).
         Returns:
-            action (N, A) in [-1, 1] and the new mean (H, N, A) to pass back as ``prev_mean`` next step.
+            action (N, A) in [-1, 1], the new mean (H, N, A) to pass back as ``prev_mean`` next step, and the
+            final std of the first step (N, A) (the exploration noise's scale in training; logged as a diagnostic).
         """
         H, S, E, P, A = self.horizon, self.num_samples, self.num_elites, self.num_pi_trajs, self.action_dim
         N = z.shape[0]
@@ -164,4 +165,4 @@ class MPPI:
         first = elite_actions[0].gather(1, choice.view(N, 1, 1).expand(N, 1, A)).squeeze(1)
         if not eval_mode:
             first = first + std[0] * torch.randn_like(first)
-        return first.clamp(-1, 1), mean
+        return first.clamp(-1, 1), mean, std[0]

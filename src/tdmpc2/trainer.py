@@ -392,6 +392,7 @@ class OnlineTrainer:
         means = _metric_means(metrics)
         metrics.clear()
         self._check_updates(step, means)
+        means.update(self.agent.plan_stats())
         for i in which:
             episode = self._finish_episode(slots[i].ep)
             steps = int(episode["obs"].shape[0]) - 1
