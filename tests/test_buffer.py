@@ -1,6 +1,7 @@
 """Replay buffer: contiguous slices inside episodes, FIFO capacity, variable lengths, state round trip."""
 
 import numpy as np
+import pytest
 import torch
 
 from tdmpc2.buffer import ReplayBuffer
@@ -117,3 +118,75 @@ def test_cut_weights_survive_state_and_eviction_and_are_inferred_for_old_checkpo
     short_done = ReplayBuffer(250, horizon=3, batch_size=16, seed=0)
     short_done.add(episode(30, 0, terminated=True))  # ended terminated: a whole (episodic) episode
     assert short_done.infer_cut_weights(99) == 0 and short_done._weights.tolist() == [1.0]
+
+
+# -- pixel observations: stacks of frames stored by their newest frame --------------------------------------------
+def pixel_episode(T, seed, k=3):
+    """An episode as obs=rgb gives it: obs[t] = the frames of steps t-k+1..t stacked channel-first, oldest first,
+    the first frame standing in before the start (repeated at reset)."""
+    g = torch.Generator().manual_seed(seed)
+    f = torch.randint(0, 256, (T + 1, 3, 6, 6), dtype=torch.uint8, generator=g)
+    obs = torch.stack([torch.cat([f[max(0, t - (k - 1 - j))] for j in range(k)]) for t in range(T + 1)])
+    act = torch.rand(T + 1, 2, generator=g)
+    act[0] = float("nan")
+    return {"obs": obs, "action": act, "reward": torch.rand(T + 1, generator=g), "terminated": torch.zeros(T + 1)}
+
+
+def _batches_equal(first, *others, n=5):
+    """The buffers draw the same batches, sampled in lockstep."""
+    for _ in range(n):
+        x = first.sample()
+        for y in (o.sample() for o in others):
+            assert torch.equal(x.obs, y.obs) and torch.equal(x.action, y.action) and torch.equal(x.reward, y.reward)
+
+
+def test_frame_stacks_are_stored_by_their_newest_frame_with_the_same_batches(tmp_path):
+    """A third of the storage, the same batches as storing the whole stacks (slices at episode starts, where
+    the first frame is repeated, included: short episodes and FIFO wraps), the same episodes back."""
+    whole = ReplayBuffer(70, horizon=3, batch_size=64, seed=5)
+    newest = ReplayBuffer(70, horizon=3, batch_size=64, seed=5, frames=3)
+    stored = ReplayBuffer(70, horizon=3, batch_size=64, seed=5, frames=3, store=tmp_path / "buffer")
+    for i, T in enumerate((20, 4, 30, 12, 25)):  # the last ones wrap and evict the first
+        for buf in (whole, newest, stored):
+            buf.add(pixel_episode(T, i))
+    assert whole._data["obs"].shape[1:] == (9, 6, 6) and newest._data["obs"].shape[1:] == (3, 6, 6)
+    assert stored.frames == 3 and stored._data["obs"].shape[1:] == (3, 6, 6)
+    _batches_equal(whole, newest, stored)
+    for a, b in zip(whole.episodes(), newest.episodes(), strict=True):
+        assert torch.equal(a["obs"], b["obs"]) and torch.equal(a["action"][1:], b["action"][1:])
+
+    # round trips: in memory and through the store's files, into a buffer built either way
+    for src, kw in ((newest, {}), (stored, {"store": tmp_path / "buffer"})):
+        again = ReplayBuffer(70, horizon=3, batch_size=64, seed=0, **kw)
+        again.load_state_dict(src.state_dict())
+        assert again.frames == 3
+        ref = ReplayBuffer(70, horizon=3, batch_size=64, seed=0)
+        ref.load_state_dict(whole.state_dict())
+        _batches_equal(ref, again)
+
+
+def test_whole_stacks_of_earlier_checkpoints_and_other_pixels_stay_whole():
+    """A checkpoint of an earlier version (whole stacks, no "frames") keeps its layout in a frames=3 buffer; a
+    first episode whose images are not frame stacks makes the buffer store them whole; in a buffer storing
+    newest frames a later episode that is not a stack is refused."""
+    old = ReplayBuffer(60, horizon=3, batch_size=16, seed=2)
+    old.add(pixel_episode(20, 0))
+    state = old.state_dict()
+    del state["frames"]
+    resumed = ReplayBuffer(60, horizon=3, batch_size=16, seed=9, frames=3)
+    resumed.load_state_dict(state)
+    assert resumed.frames == 1
+    resumed.add(pixel_episode(10, 1))  # stored whole, like the rest
+    old.add(pixel_episode(10, 1))
+    _batches_equal(old, resumed)
+
+    other = pixel_episode(20, 2)
+    other["obs"] = torch.randint(0, 256, other["obs"].shape, dtype=torch.uint8)
+    buf = ReplayBuffer(60, horizon=3, batch_size=16, frames=3)
+    buf.add(other)
+    assert buf.frames == 1 and buf._data["obs"].shape[1] == 9
+
+    buf = ReplayBuffer(60, horizon=3, batch_size=16, frames=3)
+    buf.add(pixel_episode(10, 3))
+    with pytest.raises(ValueError, match="not such stacks"):
+        buf.add(other)

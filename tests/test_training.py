@@ -191,7 +191,12 @@ def test_pixel_observations_train(tmp_path):
     after = result.agent.model.state_dict()
     for conv in ("encoder.2.weight", "encoder.8.weight"):  # first and last conv layers
         assert not torch.equal(before[conv], after[conv]), conv
-    assert trainer.buffer.sample().obs.dtype == torch.uint8
+    batch = trainer.buffer.sample()
+    assert batch.obs.dtype == torch.uint8 and batch.obs.shape[2:] == (9, 64, 64)
+    # the renders' stacks are stored by their newest frame, and come back whole
+    assert trainer.buffer.frames == 3 and trainer.buffer._data["obs"].shape[1:] == (3, 64, 64)
+    ep = trainer.buffer.episodes()[0]["obs"]
+    assert torch.equal(ep[5, :3], ep[3, 6:]) and torch.equal(ep[0, :3], ep[0, 6:])  # slot 0 of t = newest of t-2
 
 
 def test_metric_sums_mean_and_hold_no_update_outputs():

@@ -10,6 +10,11 @@ episode id + 1 of each row; ``store.json`` describes them): an episode is on dis
 checkpoint records only the small index (:meth:`state_dict`), so it costs the new rows, not the whole buffer. On
 resume :meth:`load_state_dict` maps the files again and keeps each indexed episode whose rows still carry its id
 (after a SIGKILL a run may have overwritten the oldest ones after its last checkpoint; those are dropped).
+
+Pixel observations are stacks of the last k frames (obs=rgb: k = 3, (3k, H, W) uint8, the first frame repeated
+at reset). With ``frames=k`` the buffer stores only each row's newest frame (C, H, W) and rebuilds the stacks
+when it samples, from the rows before in the same episode (the episode's first row standing in for frames before
+it): k times less memory and disk for the same batches. Each episode is checked to be such a stack when added.
 """
 
 from __future__ import annotations
@@ -41,11 +46,16 @@ class ReplayBuffer:
             that a stopped run cut short, so that resuming does not sample its steps more often than others.
         seed: seed of the sampling RNG.
         store: folder for memory-mapped storage (see the module docstring); None: storage in memory.
+        frames: k > 1: observations are stacks of k frames, stored as their newest frame (module docstring).
+            Decided by the first episode: if its observations are not such stacks, they are stored whole.
     """
 
     def __init__(self, capacity: int, horizon: int, batch_size: int, sampling: str = "trajectory", seed: int = 0,
-                 store: str | Path | None = None):
+                 store: str | Path | None = None, frames: int = 1):
         self.capacity = int(capacity)
+        if frames < 1:
+            raise ValueError(f"frames must be >= 1, got {frames}")
+        self.frames = int(frames)
         self.store = None if store is None else Path(store)
         self._maps: dict[str, np.memmap] = {}
         self._row_episode: torch.Tensor | None = None  # store only: episode id + 1 per row (0: never written)
@@ -119,7 +129,9 @@ class ReplayBuffer:
             return
         fields = {k: (str(v.numpy().dtype), list(v.shape[1:])) for k, v in episode.items()}
         fields["row_episode"] = ("int64", [])
-        meta = {"capacity": self.capacity, "fields": fields}
+        meta: dict[str, Any] = {"capacity": self.capacity, "fields": fields}
+        if self.frames > 1:  # obs rows hold the newest frame of stacks of this many (see the module docstring)
+            meta["frames"] = self.frames
         self.store.mkdir(parents=True, exist_ok=True)
         meta_path = self.store / "store.json"
         if reopen:
@@ -166,6 +178,13 @@ class ReplayBuffer:
             raise ValueError(f"episode of {n} rows does not fit a buffer of {self.capacity} rows")
         if any(int(v.shape[0]) != n for v in episode.values()):
             raise ValueError("all episode tensors need the same number of rows")
+        if self._data is None and self.frames > 1 and not _is_frame_stack(episode["obs"], self.frames):
+            self.frames = 1  # not stacks of frames (another env's pixels): stored as they are
+        if self.frames > 1:
+            if not _is_frame_stack(episode["obs"], self.frames):
+                raise ValueError(f"this buffer stores stacks of {self.frames} frames by their newest frame, and this "
+                                 "episode's observations are not such stacks")
+            episode = {**episode, "obs": _newest_frame(episode["obs"], self.frames)}
         if self._data is None:
             self._allocate(episode)
         data = self._data
@@ -203,17 +222,29 @@ class ReplayBuffer:
         return int(cut.sum())
 
     def episodes(self) -> list[dict[str, torch.Tensor]]:
-        """The stored episodes, oldest first, each as a dict of its T+1 rows (views into the storage)."""
+        """The stored episodes, oldest first, each as a dict of its T+1 rows (views into the storage; with
+        ``frames`` > 1 the observations are the rebuilt stacks, a copy)."""
         if self._data is None:
             return []
-        return [{k: v[self._starts[i]:self._starts[i] + self._lens[i]] for k, v in self._data.items()}
-                for i in np.argsort(self._ids)]
+        out = []
+        for i in np.argsort(self._ids):
+            s, n = int(self._starts[i]), int(self._lens[i])
+            ep = {k: v[s:s + n] for k, v in self._data.items()}
+            if self.frames > 1:
+                rows = torch.arange(s, s + n).view(n, 1)
+                ep["obs"] = _stack_frames(self._data["obs"], rows, np.array([s]), self.frames)[:, 0]
+            out.append(ep)
+        return out
 
     def can_sample(self) -> bool:
         return bool((self._lens >= self.horizon + 1).any())
 
     def sample_indices(self) -> np.ndarray:
         """(H+1, B) row indices of B slices."""
+        return self._draw()[0]
+
+    def _draw(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H+1, B) row indices of B slices and (B,) the first row of each slice's episode."""
         windows = self._lens - self.horizon  # valid start positions per episode
         valid = np.flatnonzero(windows > 0)
         if len(valid) == 0:
@@ -226,16 +257,18 @@ class ReplayBuffer:
         else:
             w = self._weights[valid]
             ep = self.rng.choice(valid, size=self.batch_size, p=w / w.sum())
-        start = self._starts[ep] + self.rng.integers(0, windows[ep])
+        first = self._starts[ep]
+        start = first + self.rng.integers(0, windows[ep])
         idx: np.ndarray = (start[None, :] + np.arange(self.horizon + 1)[:, None]).astype(np.int64)
-        return idx
+        return idx, first
 
     def sample(self) -> Batch:
         """A time-major Batch: obs (H+1, B, ...), action/reward/terminated (H, B, ...), task (B,) or None."""
         assert self._data is not None
-        idx = torch.from_numpy(self.sample_indices())
+        rows, first = self._draw()
+        idx = torch.from_numpy(rows)
         d = self._data
-        obs = _float32(d["obs"][idx])
+        obs = _float32(d["obs"][idx]) if self.frames == 1 else _stack_frames(d["obs"], idx, first, self.frames)
         act_idx = idx[1:]
         # Datasets on disk keep task ids as int16 and terminated as uint8; batches have long ids and float flags.
         task = d["task"][idx[0]].long() if "task" in d else None
@@ -263,6 +296,7 @@ class ReplayBuffer:
             "lens": self._lens.copy(),
             "ids": self._ids.copy(),
             "weights": self._weights.copy(),
+            "frames": self.frames,
             "num_episodes": self.num_episodes,
             "num_rows_added": self.num_rows_added,
             "rng": self.rng.bit_generator.state,
@@ -278,6 +312,8 @@ class ReplayBuffer:
         mapped again when the state is a store's index."""
         # Storage first: if it cannot be had (a missing store), the buffer stays empty rather than indexing nothing.
         self.capacity = max(self.capacity, int(state["capacity"]))
+        # The stored layout is the checkpoint's: earlier versions stored whole frame stacks (frames=1).
+        self.frames = int(state.get("frames", 1))
         if state.get("data") is not None:
             self._allocate({k: v[:1] for k, v in state["data"].items()})
             data = self._data
@@ -309,3 +345,31 @@ class ReplayBuffer:
             if self.dropped_on_load:
                 self._starts, self._lens, self._ids = self._starts[ok], self._lens[ok], self._ids[ok]
                 self._weights = self._weights[ok]
+
+
+def _newest_frame(obs: torch.Tensor, frames: int) -> torch.Tensor:
+    """(T+1, k*C, H, W) stacks -> (T+1, C, H, W), the newest (last) frame of each."""
+    c = obs.shape[1] // frames
+    return obs[:, -c:]
+
+
+def _is_frame_stack(obs: torch.Tensor, frames: int) -> bool:
+    """Whether an episode's observations (T+1, k*C, H, W) are stacks of the last k frames, oldest first, with the
+    first frame standing in before the episode's start (what obs=rgb gives: the first frame repeated at reset)."""
+    if obs.ndim != 4 or obs.shape[1] % frames:
+        return False
+    c, n = obs.shape[1] // frames, obs.shape[0]
+    newest = obs[:, -c:]
+    for j in range(frames - 1):
+        back = frames - 1 - j  # slot j holds the frame this many steps before
+        rows = (torch.arange(n) - back).clamp(min=0)
+        if not torch.equal(obs[:, j * c:(j + 1) * c], newest[rows]):
+            return False
+    return True
+
+
+def _stack_frames(stored: torch.Tensor, idx: torch.Tensor, first: np.ndarray, frames: int) -> torch.Tensor:
+    """Frame stacks (H+1, B, k*C, H, W) of rows ``idx`` (H+1, B) from newest-frame storage (R, C, H, W); ``first``
+    (B,): the first row of each column's episode, which stands in for frames before it."""
+    lo = torch.from_numpy(np.asarray(first, dtype=np.int64)).view(1, -1)
+    return torch.cat([stored[torch.maximum(idx - (frames - 1 - j), lo)] for j in range(frames)], dim=2)

@@ -174,8 +174,10 @@ class OnlineTrainer:
         capacity = transitions + transitions // L + 2 * (L + 1)
         # save_buffer: the buffer's rows live in memory-mapped files of the run folder, written as episodes end.
         store = self.rank_dir / "buffer" if cfg.save_buffer and cfg.save_agent else None
+        # obs=rgb: stacks of RGB frames, stored by their newest frame (a third of the memory; same batches).
+        frames = self.spec.obs_shape[0] // 3 if cfg.obs == "rgb" and len(self.spec.obs_shape) == 3 else 1
         self.buffer = ReplayBuffer(capacity, cfg.horizon, cfg.batch_size, cfg.buffer_sampling, seed=self.seed,
-                                   store=store)
+                                   store=store, frames=frames)
         self.step = 0
         self.episodes = 0
         self.num_updates = 0
