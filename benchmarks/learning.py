@@ -404,7 +404,9 @@ policy's entropy term (`pi_scaled_entropy`: the one the loss uses, see `entropy=
 Q scale (the 5th-95th percentile range of Q that divides the policy objective), and the policy prior's spread:
 its mean log_std (at most `log_std_max` = 2) and the share of its sampled actions within 1% of the bounds, and
 the planner's final std at the first step (between `min_std` = 0.05 and `max_std` = 2; the scale of the
-exploration noise). The first point after the 2,500 seed steps averages the 2,500 pretraining updates.
+exploration noise) and the share of its final elites' score held by the policy prior's 24 trajectories (the
+chance that the executed action is one of theirs). The first point after the 2,500 seed steps averages the
+2,500 pretraining updates.
 
 {signals}
 
@@ -460,7 +462,8 @@ SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "
            ("reward_loss", "reward loss"), ("value_loss", "value loss"),
            ("pi_scaled_entropy", "policy entropy term"), ("pi_scale", "Q scale"),
            ("pi_log_std", "policy prior: mean log_std"), ("pi_saturation", "policy prior: share of actions at +-1"),
-           ("plan_std", "planner: final std of the first action"))
+           ("plan_std", "planner: final std of the first action"),
+           ("plan_prior_share", "planner: prior's share of the elites"))
 
 
 def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
@@ -477,7 +480,7 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
     plt = _pyplot()
     if plt is None:
         return False
-    fig, axes = plt.subplots(3, 3, figsize=(11, 8))
+    fig, axes = plt.subplots(2, 5, figsize=(17, 6))
     for ax, (key, label) in zip(axes.flat, SIGNALS, strict=True):
         if not any(log[-1].get(key) not in (None, "") for _, log in runs):
             ax.text(0.5, 0.5, "not logged by these runs\n(versions before it was added)", ha="center", va="center",

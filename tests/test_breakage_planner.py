@@ -85,10 +85,14 @@ def test_task_masks_zero_padded_action_dims_in_planning():
     prev = torch.full((3, 2, 2), 0.3)  # a warm start that is non-zero in the padded dim too
     t0 = torch.tensor([False, False])
     for eval_mode in (True, False):
-        action, mean, std = planner.plan(model, torch.zeros(2, 4), prev, t0, 0.99, task=task, eval_mode=eval_mode)
-        assert torch.all(std[0, 1] == 0) and std[1, 1].item() > 0, eval_mode  # masked dims: no spread
+        action, mean, _ = planner.plan(model, torch.zeros(2, 4), prev, t0, 0.99, task=task, eval_mode=eval_mode)
         assert torch.all(action[0, 1] == 0) and torch.all(mean[:, 0, 1] == 0), eval_mode
         assert action[1, 1].item() != 0 and mean[0, 1, 1].item() < 0, eval_mode  # pulled from 0.3 towards -0.7
+    # the std diagnostic averages the task's own dims only: with the std held at 0.5, 0.5 in both rows (0.25 for
+    # row 0 if its padded dim, std 0, were counted)
+    fixed = make_planner(A=2, iterations=1, num_samples=64, num_elites=8, num_pi_trajs=0, min_std=0.5, max_std=0.5)
+    _, _, stats = fixed.plan(model, torch.zeros(2, 4), prev, t0, 0.99, task=task, eval_mode=True)
+    torch.testing.assert_close(stats[:, 0], torch.tensor([0.5, 0.5]))
 
 
 def test_value_estimate_uses_each_rows_discount():

@@ -910,9 +910,9 @@ def test_warm_up_leaves_no_trace(compiled):
     assert all(p.grad is None for p in agent.model.parameters()) and not agent.model.training
 
 
-def test_plan_stats_average_the_training_plans_first_step_std_and_reset():
-    """plan_std: the mean over training planning calls of the final first-step std (over envs and active dims);
-    evaluation calls do not count; reading resets; in multitask a task's padded dims are left out."""
+def test_plan_stats_average_the_training_plans_diagnostics_and_reset():
+    """plan_std / plan_prior_share: the means over training planning calls and their envs of the planner's
+    diagnostics; evaluation calls do not count; reading resets."""
     agent = make()
     stds = []
     plan = agent._plan_fn
@@ -930,13 +930,7 @@ def test_plan_stats_average_the_training_plans_first_step_std_and_reset():
     agent.act(obs, t0=False)
     agent.act(obs[:1], t0=True, eval_mode=True)
     stats = agent.plan_stats()
-    assert len(stds) == 2 and stats["plan_std"] == pytest.approx(torch.stack(stds).mean().item(), rel=1e-5)
+    want = torch.stack(stds).mean(dim=(0, 1))
+    assert len(stds) == 2 and stats["plan_std"] == pytest.approx(want[0].item(), rel=1e-5)
+    assert stats["plan_prior_share"] == pytest.approx(want[1].item(), rel=1e-5, abs=1e-7)
     assert agent.cfg.min_std <= stats["plan_std"] <= agent.cfg.max_std and agent.plan_stats() == {}
-
-    mt = make(MT_SPEC)
-    plan, out = mt._plan_fn, []
-    mt._plan_fn = lambda *args: out.append(plan(*args)) or out[-1]
-    mt.act(torch.randn(2, OBS), t0=True, task=torch.tensor([1, 1]))  # task b: action dim 1 only
-    std = out[0][2]
-    assert (std[:, 1] == 0).all() and (std[:, 0] > 0).all()
-    assert mt.plan_stats()["plan_std"] == pytest.approx(std[:, 0].mean().item(), rel=1e-5)  # the padded dim left out

@@ -45,10 +45,11 @@ def test_planner_finds_known_optimum():
     target = torch.tensor([0.6, -0.3])
     model, planner = QuadraticModel(target), make_planner()
     z = torch.zeros(3, 4)
-    action, mean, std = planner.plan(model, z, torch.zeros(3, 3, 2), torch.ones(3, dtype=torch.bool), 0.99,
+    action, mean, stats = planner.plan(model, z, torch.zeros(3, 3, 2), torch.ones(3, dtype=torch.bool), 0.99,
                                 eval_mode=True)
-    assert action.shape == (3, 2) and mean.shape == (3, 3, 2) and std.shape == (3, 2)
-    assert (std >= planner.min_std).all() and (std <= planner.max_std).all()
+    assert action.shape == (3, 2) and mean.shape == (3, 3, 2) and stats.shape == (3, 2)
+    assert (stats[:, 0] >= planner.min_std).all() and (stats[:, 0] <= planner.max_std).all()
+    assert ((stats[:, 1] >= 0) & (stats[:, 1] <= 1 + 1e-6)).all()
     assert torch.allclose(action, target.expand(3, 2), atol=0.08)
     assert torch.allclose(mean, target.expand(3, 3, 2), atol=0.05)
 
@@ -66,3 +67,20 @@ def test_actions_in_bounds_and_training_noise():
 def test_iterations_grow_for_large_action_spaces():
     assert make_planner(A=6).iterations == 6 and make_planner(A=21).iterations == 8
 
+
+
+def test_prior_share_is_the_elites_score_held_by_the_prior_trajectories():
+    """The toy prior proposes a = 0 everywhere: optimal when the target is 0 (its trajectories are the best
+    elites and hold much of the score), useless when the target is far (they never make the elites)."""
+    shares = {}
+    for target in (0.0, 0.9):
+        torch.manual_seed(0)
+        planner = make_planner(num_pi_trajs=24)
+        _, _, stats = planner.plan(QuadraticModel(torch.full((2,), target)), torch.zeros(4, 4), torch.zeros(3, 4, 2),
+                                   torch.ones(4, dtype=torch.bool), 0.99, eval_mode=True)
+        shares[target] = stats[:, 1]
+    assert (shares[0.0] > 0.2).all() and (shares[0.9] == 0).all(), shares
+    torch.manual_seed(0)
+    _, _, stats = make_planner(num_pi_trajs=0).plan(QuadraticModel(torch.zeros(2)), torch.zeros(4, 4),
+                                                    torch.zeros(3, 4, 2), torch.ones(4, dtype=torch.bool), 0.99)
+    assert (stats[:, 1] == 0).all()  # no prior trajectories

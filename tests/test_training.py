@@ -61,6 +61,7 @@ def test_training_runs_updates_and_changes_weights(trained):
         assert key in train_rows[-1]
     # diagnostics: the planner's spread only once it plans (the first episode is random), the prior's spread
     assert train_rows[0]["plan_std"] == "" and cfg_std_bounds(float(train_rows[-1]["plan_std"]))
+    assert 0 <= float(train_rows[-1]["plan_prior_share"]) <= 1
     assert -10 <= float(train_rows[-1]["pi_log_std"]) <= 2 and 0 <= float(train_rows[-1]["pi_saturation"]) <= 1
     assert (work / "config.json").is_file() and (work / "models" / "final.pt").is_file()
 

@@ -141,9 +141,9 @@ class TDMPC2:
         # Which of NONFINITE_KEYS has been NaN/inf in an update since the last nonfinite_updates(): accumulated on
         # the device, so update() has no host sync; the trainer reads it once per episode and before checkpoints.
         self._nonfinite = torch.zeros(len(NONFINITE_KEYS), dtype=torch.bool, device=self.device)
-        # Sum of the planner's final first-step std (mean over envs and active action dims) over the training
-        # planning calls since the last plan_stats(): on the device, read once per train.csv row.
-        self._plan_std_sum = torch.zeros((), device=self.device)
+        # Sums of the planner's diagnostics (first-step std, the prior's share of the elites; means over envs) over
+        # the training planning calls since the last plan_stats(): on the device, read once per train.csv row.
+        self._plan_stats_sum = torch.zeros(2, device=self.device)
         self._plan_calls = 0
         self._autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.dtype == "bfloat16"
@@ -209,7 +209,7 @@ class TDMPC2:
             return
         cfg, spec = self.cfg, self.spec
         rng = torch.get_rng_state()
-        prev_mean, plan_stats = self._prev_mean, (self._plan_std_sum, self._plan_calls)
+        prev_mean, plan_stats = self._prev_mean, (self._plan_stats_sum, self._plan_calls)
         obs_dtype = torch.uint8 if len(spec.obs_shape) == 3 else torch.float32
         if cfg.mpc:
             # The calls exactly as the trainer and evaluate() make them (a (N,) bool tensor; a Python bool), so the
@@ -242,7 +242,7 @@ class TDMPC2:
             for p in self.model.parameters():
                 p.grad = None
         self._prev_mean = prev_mean
-        self._plan_std_sum, self._plan_calls = plan_stats
+        self._plan_stats_sum, self._plan_calls = plan_stats
         torch.set_rng_state(rng)
 
     # -- acting ----------------------------------------------------------------------------------------------
@@ -289,14 +289,13 @@ class TDMPC2:
                     self._note_compile()
                 if self._cudagraphs:
                     torch.compiler.cudagraph_mark_step_begin()
-                action, mean, std = self._plan_fn(
+                action, mean, stats = self._plan_fn(
                     self.model, z, self._prev_mean, t0, self._task_discount(task, 3), task, noise_free, eval_mode
                 )
                 # A copy: CUDA-graph outputs are overwritten by the next replay, and the mean is the next input.
                 self._prev_mean = mean.clone() if self._cudagraphs else mean
                 if not eval_mode:
-                    active = std.ne(0)  # masked action dims (multitask) have std 0; the others at least min_std
-                    self._plan_std_sum = self._plan_std_sum + (std * active).sum() / active.sum().clamp(min=1)
+                    self._plan_stats_sum = self._plan_stats_sum + stats.float().mean(0)
                     self._plan_calls += 1
             else:
                 action, info = self.model.pi(z, task)
@@ -305,15 +304,16 @@ class TDMPC2:
         return action.float().cpu()
 
     def plan_stats(self) -> dict[str, float]:
-        """``plan_std``: the mean over the training planning calls since the last call of the planner's final
-        std at the first step (over envs and the task's action dims; between min_std and max_std), then reset.
-        Empty without such calls. One host sync."""
+        """Means over the training planning calls since the last call (and over their envs), then reset:
+        ``plan_std``, the planner's final std at the first step over the task's action dims (between min_std
+        and max_std), and ``plan_prior_share``, the share of the final elites' score held by the policy prior's
+        trajectories (see :meth:`MPPI.plan`). Empty without such calls. One host sync."""
         if not self._plan_calls:
             return {}
-        out = {"plan_std": float(self._plan_std_sum) / self._plan_calls}
-        self._plan_std_sum = torch.zeros((), device=self.device)
+        std, prior = (self._plan_stats_sum / self._plan_calls).tolist()
+        self._plan_stats_sum = torch.zeros(2, device=self.device)
         self._plan_calls = 0
-        return out
+        return {"plan_std": std, "plan_prior_share": prior}
 
     # -- learning --------------------------------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:

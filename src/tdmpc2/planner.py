@@ -114,8 +114,10 @@ class MPPI:
                 ``uncertainty_train``); None: the same as ``eval_mode`` (the agent passes it apart, since evaluation
                 with ``eval_noise=true`` plans with noise).
         Returns:
-            action (N, A) in [-1, 1], the new mean (H, N, A) to pass back as ``prev_mean`` next step, and the
-            final std of the first step (N, A) (the exploration noise's scale in training; logged as a diagnostic).
+            action (N, A) in [-1, 1], the new mean (H, N, A) to pass back as ``prev_mean`` next step, and
+            diagnostics (N, 2) (logged, never used): the final std of the first step averaged over the task's
+            action dims (the scale of the exploration noise in training), and the share of the final elites'
+            score held by the policy prior's trajectories (the chance that the executed action is one of theirs).
         """
         H, S, E, P, A = self.horizon, self.num_samples, self.num_elites, self.num_pi_trajs, self.action_dim
         N = z.shape[0]
@@ -165,4 +167,7 @@ class MPPI:
         first = elite_actions[0].gather(1, choice.view(N, 1, 1).expand(N, 1, A)).squeeze(1)
         if not eval_mode:
             first = first + std[0] * torch.randn_like(first)
-        return first.clamp(-1, 1), mean, std[0]
+        active = std[0].ne(0)  # masked action dims have std 0; the others at least min_std
+        spread = (std[0] * active).sum(-1) / active.sum(-1).clamp(min=1)  # (N,)
+        from_prior = (score * (elite_idx < P)).sum(1)  # (N,); elites 0..P-1 of the samples are the prior's
+        return first.clamp(-1, 1), mean, torch.stack([spread, from_prior], dim=-1)
