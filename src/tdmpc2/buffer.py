@@ -105,9 +105,7 @@ class ReplayBuffer:
         buf._lens = np.asarray(lens, dtype=np.int64).copy()
         n = len(buf._starts)
         buf._ids = np.arange(n, dtype=np.int64)
-        buf._weights = np.ones(n, dtype=np.float64) if weights is None else np.asarray(weights, np.float64).copy()
-        if buf._weights.shape != (n,) or not ((buf._weights > 0) & (buf._weights <= 1)).all():
-            raise ValueError(f"weights: expected {n} values in (0, 1]")
+        buf._weights = sampling_weights(weights, n)
         buf.num_episodes, buf.num_rows_added, buf._cursor = n, int(buf._lens.sum()), rows
         return buf
 
@@ -178,13 +176,14 @@ class ReplayBuffer:
             raise ValueError(f"episode of {n} rows does not fit a buffer of {self.capacity} rows")
         if any(int(v.shape[0]) != n for v in episode.values()):
             raise ValueError("all episode tensors need the same number of rows")
-        if self._data is None and self.frames > 1 and not _is_frame_stack(episode["obs"], self.frames):
-            self.frames = 1  # not stacks of frames (another env's pixels): stored as they are
         if self.frames > 1:
-            if not _is_frame_stack(episode["obs"], self.frames):
+            if _is_frame_stack(episode["obs"], self.frames):
+                episode = {**episode, "obs": _newest_frame(episode["obs"], self.frames)}
+            elif self._data is None:
+                self.frames = 1  # the first episode is not stacks of frames (another env's pixels): stored whole
+            else:
                 raise ValueError(f"this buffer stores stacks of {self.frames} frames by their newest frame, and this "
                                  "episode's observations are not such stacks")
-            episode = {**episode, "obs": _newest_frame(episode["obs"], self.frames)}
         if self._data is None:
             self._allocate(episode)
         data = self._data
@@ -217,7 +216,7 @@ class ReplayBuffer:
         steps = self._lens - 1
         last = torch.from_numpy(self._starts + self._lens - 1)
         ended_terminated = self._data["terminated"][last].float().numpy().reshape(-1) > 0
-        cut = (steps < episode_length) & ~ended_terminated & (steps > 0)
+        cut = cut_short(steps, ended_terminated, episode_length) & (steps > 0)
         self._weights = np.where(cut, np.maximum(steps, 1) / episode_length, self._weights)
         return int(cut.sum())
 
@@ -373,3 +372,19 @@ def _stack_frames(stored: torch.Tensor, idx: torch.Tensor, first: np.ndarray, fr
     (B,): the first row of each column's episode, which stands in for frames before it."""
     lo = torch.from_numpy(np.asarray(first, dtype=np.int64)).view(1, -1)
     return torch.cat([stored[torch.maximum(idx - (frames - 1 - j), lo)] for j in range(frames)], dim=2)
+
+
+def cut_short(steps: np.ndarray, ended_terminated: np.ndarray, episode_length: int) -> np.ndarray:
+    """(E,) bool: which stored episodes (``steps`` agent steps each, ``ended_terminated`` at their last step) a
+    stop cut short: shorter than the task's ``episode_length`` and not ended by termination. The trainer stores
+    such an episode when it stops mid-episode, and the resumed run starts a new one."""
+    cut: np.ndarray = (np.asarray(steps) < episode_length) & ~np.asarray(ended_terminated, dtype=bool)
+    return cut
+
+
+def sampling_weights(weights: np.ndarray | None, n: int) -> np.ndarray:
+    """``weights`` as (n,) float64 sampling weights, checked to be in (0, 1] (None: n ones, whole episodes)."""
+    w = np.ones(n, dtype=np.float64) if weights is None else np.asarray(weights, np.float64).copy()
+    if w.shape != (n,) or not ((w > 0) & (w <= 1)).all():
+        raise ValueError(f"weights: expected {n} values in (0, 1]")
+    return w

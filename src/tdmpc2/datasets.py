@@ -762,10 +762,10 @@ class DatasetWriter:
         """Append whole episodes: (R, ...) arrays (``terminated`` optional: zeros) with ``lens`` rows each; ``file``
         and ``first_row`` name where they came from in problem messages; ``weights`` (E,): their sampling
         weights in (0, 1] (default 1: whole rows)."""
+        from .buffer import sampling_weights
+
         lens = np.asarray(lens, np.int64)
-        w = np.ones(len(lens), np.float64) if weights is None else np.asarray(weights, np.float64)
-        if w.shape != lens.shape or not ((w > 0) & (w <= 1)).all():
-            raise ValueError(f"weights: expected {len(lens)} values in (0, 1]")
+        w = sampling_weights(weights, len(lens))
         if not self.check.block(file, data, lens, first_row):
             return  # unusable block: nothing to write (close() reports why)
         if not self._files:
@@ -990,14 +990,14 @@ def export_run(ex: _Exporter, run: Path) -> dict[str, Any]:
         if k not in store.fields or len(store.fields[k][1]) != (1 if k in ("obs", "action") else 0):
             raise DatasetError(f"{store_dir}: field {k} missing or not state-shaped ({store.fields.get(k)})")
     ex.start(str(store_dir), task, store.fields["obs"][1][0], store.fields["action"][1][0])
+    from .buffer import cut_short
+
     episodes = store.run_episodes()
     length = _episode_length(task, episodes)
     cut = 0
     for s, n in episodes.tolist():
         term = store.read("terminated", s, s + n)
-        # As the trainer decides it (ReplayBuffer.infer_cut_weights): shorter than a whole episode and not ended
-        # by termination, so a stop cut it short, and the resumed run began a new episode.
-        is_cut = length is not None and n - 1 < length and not term[-1] > 0
+        is_cut = length is not None and bool(cut_short(np.array([n - 1]), term[-1:] > 0, length)[0])
         cut += is_cut
         ex.episode(store.read("obs", s, s + n), store.read("action", s, s + n), store.read("reward", s, s + n),
                    term, cut_of=length if is_cut else None)
