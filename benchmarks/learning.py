@@ -232,13 +232,16 @@ def report(args: argparse.Namespace) -> None:
     print("\n".join(lines))
 
 
-def read_eval(path: Path, metric: str) -> dict[int, tuple[float, int | None]]:
-    """{frames: (value, evaluation episodes)} from one run's eval.csv (episodes None where not logged)."""
+def read_eval(path: Path, metric: str) -> dict[int, tuple[float, int | None, tuple[float, float] | None]]:
+    """{frames: (value, evaluation episodes, (lowest, highest) episode)} from one run's eval.csv (episodes and
+    spread None where not logged; the spread only for returns)."""
     out = {}
     with open(path) as f:
         for r in csv.DictReader(f):
             episodes = r.get("eval_episodes")
-            out[int(float(r["step"]))] = (float(r[f"episode_{metric}"]), int(float(episodes)) if episodes else None)
+            lo, hi = r.get(f"episode_{metric}_min"), r.get(f"episode_{metric}_max")
+            out[int(float(r["step"]))] = (float(r[f"episode_{metric}"]), int(float(episodes)) if episodes else None,
+                                          (float(lo), float(hi)) if lo and hi else None)
     return out
 
 
@@ -393,6 +396,7 @@ Machine: {machines}.
 
 Ours (black: model_size=1; red: model_size=5) over the published TD-MPC2 seeds (blue; pixels: the published pixel
 runs) and, where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
+Vertical bars on our curves span the lowest to the highest episode return of an evaluation (where logged).
 
 {figures}
 
@@ -448,10 +452,17 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
             ax.plot(*zip(*pts, strict=True), color=color, alpha=0.45, marker=".",
                     label=f"{label} (published)" if i == 0 else None)
     for r in rows:
-        pts = sorted((x, v) for x, (v, _) in r["evals"].items())
+        pts = sorted((x, v) for x, (v, _, _) in r["evals"].items())
         color = "black" if r["model_size"] == 1 else "tab:red"
         ax.plot(*zip(*pts, strict=True), color=color, marker="o", ms=3,
                 label=f"ours, model_size={r['model_size']}, seed {r['seed']}")
+        # the lowest and highest episode of each evaluation, where eval.csv has them
+        spread = sorted((x, v, lh) for x, (v, _, lh) in r["evals"].items() if lh is not None)
+        if spread:
+            xs, vs, lhs = zip(*spread, strict=True)
+            ax.errorbar(xs, vs, yerr=[[v - lo for v, (lo, _) in zip(vs, lhs, strict=True)],
+                                      [hi - v for v, (_, hi) in zip(vs, lhs, strict=True)]],
+                        fmt="none", ecolor=color, alpha=0.6, capsize=2)
     ax.set_xlim(0, 205_000)
     _save(plt, fig, ax, task + (" (pixels)" if obs == "rgb" else ""),
           "success rate" if metric == "success" else "episode return", path)

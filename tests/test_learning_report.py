@@ -142,3 +142,17 @@ def test_signals_figure_draws_each_runs_training_log(learning, tmp_path):
     assert learning._plot_signals("walker-run", [row], path) and path.stat().st_size > 0
     assert not learning._plot_signals("walker-run", [{**row, "dir": tmp_path / "none"}], tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+def test_eval_spread_is_read_where_logged_and_drawn(learning, tmp_path):
+    """eval.csv of earlier versions has no per-episode spread; newer rows do, and the curve plot draws it."""
+    header = "step,agent_step,episode_reward,episode_success,eval_episodes,episode_reward_min,episode_reward_max\n"
+    path = tmp_path / "eval.csv"
+    _write(path, header + "0,0,30,0,3,,\n10000,5000,400,0,3,150,560\n")
+    evals = learning.read_eval(path, "reward")
+    assert evals == {0: (30.0, 3, None), 10_000: (400.0, 3, (150.0, 560.0))}
+    assert learning.read_eval(path, "success")[10_000] == (0.0, 3, None)  # successes have no spread column
+    pytest.importorskip("matplotlib")
+    row = {"evals": evals, "model_size": 1, "seed": 1}
+    assert learning._plot_parity("cartpole-swingup", "state", [row], tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 0

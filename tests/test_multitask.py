@@ -263,7 +263,8 @@ def test_side_by_side_evaluation_equals_one_task_at_a_time(pretrained):
     assert list(side["tasks"]) == ["cartpole-balance", "acrobot-swingup", "pendulum-swingup"]
     for name, r in alone["tasks"].items():
         assert r["episode_length"] == side["tasks"][name]["episode_length"] == 500
-        assert side["tasks"][name]["episode_reward"] == pytest.approx(r["episode_reward"], rel=1e-3, abs=1e-2), name
+        for key in ("episode_reward", "episode_reward_min", "episode_reward_max"):
+            assert side["tasks"][name][key] == pytest.approx(r[key], rel=1e-3, abs=1e-2), (name, key)
     assert side["normalized_score"] == pytest.approx(alone["normalized_score"], rel=1e-3, abs=1e-3)
     env.close()
 

@@ -55,6 +55,8 @@ def test_training_runs_updates_and_changes_weights(trained):
     evals = rows(work / "eval.csv")
     assert [int(r["agent_step"]) for r in evals] == [0, 500, 1000]
     assert [int(r["step"]) for r in evals] == [0, 1000, 2000]  # environment frames (action repeat 2)
+    for r in evals:  # one episode each: its spread is its return
+        assert r["episode_reward_min"] == r["episode_reward"] == r["episode_reward_max"]
     train_rows = rows(work / "train.csv")
     assert len(train_rows) == 2 and float(train_rows[-1]["total_loss"]) > 0
     for key in ("consistency_loss", "reward_loss", "value_loss", "grad_norm", "pi_loss", "agent_steps_per_second"):
@@ -89,6 +91,23 @@ def test_evaluate_command(trained, capsys):
     _, work, _, _ = trained
     assert main(["evaluate", f"checkpoint={work / 'models' / 'final.pt'}", "eval_episodes=1"]) == 0
     assert "cartpole-balance: reward" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_evaluation_reports_the_spread_of_its_episodes(trained):
+    """An evaluation's min and max are those of its episodes' returns (eval.csv's episode_reward_min/_max tell
+    one fallen episode from a fallen policy)."""
+    from tdmpc2.envs import make_env
+    from tdmpc2.evaluation import evaluate
+
+    cfg, _, _, result = trained
+    env, _ = make_env(cfg)
+    returns: list[float] = []
+    out = evaluate(result.agent, env, 3, seed=5, on_episode=lambda i, r: returns.append(r["episode_reward"]))
+    env.close()
+    assert out["episodes"] == 3 and len(returns) == 3
+    assert out["episode_reward_min"] == min(returns) and out["episode_reward_max"] == max(returns)
+    assert out["episode_reward"] == pytest.approx(sum(returns) / 3)
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ evaluate``: single-task episodes (:func:`evaluate`) and per-task evaluation of a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import gymnasium as gym
@@ -25,8 +26,10 @@ def evaluate(
     task: int | None = None,
     stop: StopRequest | None = None, on_episode=None, abandon: bool = False,
 ) -> dict:
-    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length and
-    ``episodes``, the number run. If ``video`` is a list, the frames of the first episode are appended to it.
+    """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length,
+    ``episode_reward_min`` / ``episode_reward_max`` (the spread over the episodes: whether a low mean is one fallen
+    episode or all of them) and ``episodes``, the number run. If ``video`` is a list, the frames of the first
+    episode are appended to it.
     ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
     it). ``stop``: once set, no further episode starts (the result then has fewer than ``episodes``); with
     ``abandon``, the episode in progress is dropped at its next agent step as well (training runs, which redo the
@@ -59,11 +62,20 @@ def evaluate(
         lengths.append(t)
         if on_episode is not None:
             on_episode(i, {"episode_reward": ep_reward, "episode_success": successes[-1], "episode_length": t})
-    mean = (lambda v: float(np.mean(v))) if rewards else (lambda v: float("nan"))
+    return _summary(rewards, successes, lengths)
+
+
+def _summary(rewards: Sequence[float], successes: Sequence[float], lengths: Sequence[float]) -> dict:
+    """An evaluation's result from its episodes' returns, final successes and lengths (NaN where none ran)."""
+    def over(f, v):
+        return float(f(v)) if v else float("nan")
+
     return {
-        "episode_reward": mean(rewards),
-        "episode_success": mean(successes),
-        "episode_length": mean(lengths),
+        "episode_reward": over(np.mean, rewards),
+        "episode_reward_min": over(np.min, rewards),
+        "episode_reward_max": over(np.max, rewards),
+        "episode_success": over(np.mean, successes),
+        "episode_length": over(np.mean, lengths),
         "episodes": len(rewards),
     }
 
@@ -169,9 +181,7 @@ def _evaluate_side_by_side(agent: TDMPC2, env: MultitaskEnv, ids: list[int], epi
             stats[i]["r"].append(ret[j])
             stats[i]["s"].append(success[j])
             stats[i]["l"].append(length[j])
-    mean = (lambda v: float(np.mean(v)) if v else float("nan"))
-    return {i: {"episode_reward": mean(v["r"]), "episode_success": mean(v["s"]), "episode_length": mean(v["l"]),
-                "episodes": len(v["r"])} for i, v in stats.items()}
+    return {i: _summary(v["r"], v["s"], v["l"]) for i, v in stats.items()}
 
 
 __all__ = ["evaluate", "evaluate_tasks", "has_normalized_score", "normalized_score"]

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from .config import Config
 
 EVAL_FIELDS = ["step", "agent_step", "episode", "episode_reward", "episode_success", "episode_length",
-               "elapsed_time", "steps_per_second"]
+               "elapsed_time", "steps_per_second", "episode_reward_min", "episode_reward_max"]
 
 
 def _fmt(v: Any) -> str:
@@ -192,7 +192,8 @@ class Logger:
         self._external(category, metrics, step)
 
     def log_eval(self, metrics: dict[str, Any]) -> None:
-        """metrics: agent_step, episode, episode_reward, episode_success, episode_length, elapsed_time."""
+        """metrics: agent_step, episode, episode_reward (+ _min, _max over the episodes), episode_success,
+        episode_length, elapsed_time."""
         row = {"step": metrics["agent_step"] * self.action_repeat, **metrics}
         row["steps_per_second"] = metrics["agent_step"] / max(metrics["elapsed_time"], 1e-9)
         if self.eval_log is not None:
