@@ -6,6 +6,8 @@ Usage::
         --out benchmarks/results/cpu -- model_size=1 eval_episodes=2 eval_freq=2500
     python benchmarks/learning.py report --out benchmarks/results/cpu
     python benchmarks/learning.py compare benchmarks/results/cpu benchmarks/results/cpu-fast [--plot DIR]
+    python benchmarks/learning.py parity --jobs 2          # the learning-parity panel, two runs at a time
+    python benchmarks/learning.py report --parity          # its results page, docs/results.md
 
 ``run`` trains each (task, seed) with ``tdmpc2 train`` (extra ``key=value`` after ``--``) into
 ``<out>/<task>/<seed>/`` (resumable: rerun the same command). ``report`` writes ``<out>/summary.md`` (our last
@@ -120,26 +122,103 @@ def machine_facts() -> dict:
 
 
 def parity(args: argparse.Namespace) -> None:
-    """Run panel entries given as task[:model_size[:obs]], one after another (each resumable with the same command;
-    a run already evaluated at 100k frames is skipped). Every start or resume appends the machine's facts to
-    ``machine.jsonl`` in the run directory."""
+    """Run panel entries given as task[:model_size[:obs]] (none given: the whole panel), up to ``--jobs`` at once.
+
+    Each run is a resumable ``tdmpc2 train`` command; a run already evaluated at 100k frames is skipped, runs with
+    a checkpoint (in progress) go first, then the others in the order given. Seeds: those of ``--seeds``, or by
+    the pass rule seed 1 and, once seed 1 has finished short of the pass line, seed 2. A run another process is
+    training (its folder's lock is held) is left to it. Every start or resume appends the machine's facts to
+    ``machine.jsonl`` in the run directory. With ``--jobs`` above 1 each run's output goes to ``train.log`` in its
+    folder and each child gets ``OMP_NUM_THREADS`` = cores / jobs unless it is set. SIGINT/SIGTERM reach every
+    running child, which checkpoints; nothing new starts then, and rerunning the command continues."""
     import json
+    import os
 
-    for name in args.runs:
-        task, model_size, obs = parse_entry(name)
-        for seed in args.seeds:
-            cmd = parity_command(task, model_size, obs, seed, Path(args.out), sys.executable)
-            work = parity_dir(Path(args.out), task, model_size, obs, seed)
-            if (work / "eval.csv").is_file() and PARITY_FRAMES in read_eval(work / "eval.csv", metric_for(task)):
+    from tdmpc2.stop import SideBySide
+
+    out = Path(args.out)
+    entries = [parse_entry(n) for n in args.runs] if args.runs else list(PANEL)
+    jobs = max(1, args.jobs)
+    env = dict(os.environ)
+    if jobs > 1:
+        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // jobs)))
+    said: set[str] = set()
+    failed: list[str] = []
+    ran: set[str] = set()  # each run starts once here (one that ended short of 100k frames is not restarted)
+    codes: list[int] = []
+
+    def say(line: str) -> None:
+        if line not in said:
+            said.add(line)
+            print(line, flush=True)
+
+    with SideBySide() as kids:
+        while True:
+            free = 0 if kids.stopped else jobs - len(kids.running)
+            for key, work, cmd in next_runs(entries, args.seeds, out, ran, free, say):
+                ran.add(key)
+                work.mkdir(parents=True, exist_ok=True)
+                with open(work / "machine.jsonl", "a") as f:
+                    f.write(json.dumps(machine_facts()) + "\n")
+                print("$", " ".join(cmd), flush=True)
+                kids.start(key, [*cmd, *args.overrides], log=work / "train.log" if jobs > 1 else None, env=env)
+            if not kids.running:
+                break
+            for key, rc in kids.wait():
+                codes.append(rc)
+                if rc != 0 and not kids.stopped:
+                    failed.append(key)
+                    say(f"{key}: failed with exit code {rc}" + (" (see its train.log)" if jobs > 1 else ""))
+                else:
+                    say(f"{key}: {'stopped' if kids.stopped else 'ended'} (exit code {rc})")
+    if kids.stopped:
+        print(f"stopped ({kids.stopped}); rerun the same command to continue", flush=True)
+        raise SystemExit(max(codes, default=0))
+    if failed:
+        raise SystemExit(f"failed: {', '.join(failed)}")
+
+
+def next_runs(entries: list[tuple[str, int, str]], seeds: list[int] | None, out: Path, busy: set[str], n: int,
+              say=print) -> list[tuple[str, Path, list[str]]]:
+    """Up to ``n`` runs to start now, as (key, run folder, command): of the ``entries``' seeds (``seeds``, or by
+    the pass rule: 1, then 2 where seed 1 finished short of the pass line), not complete, not in ``busy`` (keys
+    started here already) and not held by another process; those with a checkpoint first."""
+    from tdmpc2.checkpoint import checkpoint_exists
+    from tdmpc2.runs import RunInUseError, RunLock
+
+    candidates = []
+    for task, model_size, obs in entries:
+        metric = metric_for(task)
+        finals: dict[int, float | None] = {}
+        for seed in seeds or [1, 2]:
+            work = parity_dir(out, task, model_size, obs, seed)
+            evals = read_eval(work / "eval.csv", metric) if (work / "eval.csv").is_file() else {}
+            finals[seed] = evals[PARITY_FRAMES][0] if PARITY_FRAMES in evals else None
+            if seeds is None and seed == 2:
+                first, published = finals.get(1), published_at(task, obs)
+                if first is None or not published or first >= pass_threshold(task, published):
+                    continue  # seed 2 only where seed 1 finished short
+            key = f"{task}{'-rgb' if obs == 'rgb' else ''}/{model_size}/{seed}"
+            if finals[seed] is not None:
                 # A finished run keeps no checkpoint: its command would start it again from scratch.
-                print(f"{work}: complete (evaluated at {PARITY_FRAMES:,} frames), skipped", flush=True)
+                say(f"{work}: complete (evaluated at {PARITY_FRAMES:,} frames), skipped")
                 continue
-            work.mkdir(parents=True, exist_ok=True)
-            with open(work / "machine.jsonl", "a") as f:
-                f.write(json.dumps(machine_facts()) + "\n")
-            print("$", " ".join(cmd), flush=True)
-            run_in_turn([*cmd, *args.overrides])
-
+            if key in busy:
+                continue
+            in_progress = checkpoint_exists(work / "models" / "checkpoint.pt")
+            candidates.append((0 if in_progress else 1, len(candidates), key, work,
+                               parity_command(task, model_size, obs, seed, out, sys.executable)))
+    chosen = []
+    for _, _, key, work, cmd in sorted(candidates, key=lambda c: c[:2]):
+        if len(chosen) >= n:
+            break
+        try:
+            RunLock(work).release()  # held by another process: it is training this run
+        except RunInUseError:
+            say(f"{work}: another process is training it, left to it")
+            continue
+        chosen.append((key, work, cmd))
+    return chosen
 
 
 def pass_threshold(task: str, published: list[float]) -> float:
@@ -416,11 +495,20 @@ chance that the executed action is one of theirs). The first point after the 2,5
 
 ## Reproduce
 
+The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
+where seed 1 finishes short of its pass line, finished runs skipped, each run's output in its folder's
+`train.log`):
+
+```bash
+python benchmarks/learning.py parity --jobs 2
+```
+
 Each run is resumable: the same command continues it from its last checkpoint (the replay buffer, kept in the run
-folder, is part of the run's state). Ctrl-C or SIGTERM to the script stops the run in progress at its next safe
-point, with a checkpoint, and starts no further run. Results land in
+folder, is part of the run's state). Ctrl-C or SIGTERM to the script stops the runs in progress at their next safe
+point, with a checkpoint, and starts no further run. A run folder is held by the process training in it, so a
+second runner on the same machine leaves that run alone. Results land in
 `benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`, `train.csv`, `config.json`,
-`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`.
+`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`. One run alone:
 
 ```bash
 {commands}
@@ -624,9 +712,12 @@ def main() -> None:
     r.add_argument("--frames", type=int, default=100_000)
     r.add_argument("--seeds", nargs="+", type=int, default=[1])
     r.add_argument("--out", default="benchmarks/results/cpu")
-    par = sub.add_parser("parity", help="run learning-parity panel entries (task[:model_size[:obs]])")
-    par.add_argument("runs", nargs="+")
-    par.add_argument("--seeds", nargs="+", type=int, default=[1])
+    par = sub.add_parser("parity", help="run learning-parity panel entries (task[:model_size[:obs]]; none: the "
+                         "whole panel)")
+    par.add_argument("runs", nargs="*")
+    par.add_argument("--seeds", nargs="+", type=int, default=None,
+                     help="default: seed 1, and seed 2 where seed 1 finished short of the pass line")
+    par.add_argument("--jobs", type=int, default=1, help="runs at once (one process each; two fit two cores)")
     par.add_argument("--out", default="benchmarks/results/parity")
     rep = sub.add_parser("report")
     rep.add_argument("--out", default=None, help="results directory (default: benchmarks/results/parity with "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
@@ -114,20 +115,106 @@ def test_run_speed_is_the_median_after_the_pretraining_episode(learning, tmp_pat
     assert learning.run_speed(tmp_path) is None  # no episode after the pretraining one yet
 
 
-def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, monkeypatch, capsys):
-    """A finished run keeps no checkpoint, so its command would start it over: the runner skips it."""
+class FakeKids:
+    """stop.SideBySide without processes: every started run ends at the next wait with the code of ``codes``."""
+
+    codes: ClassVar[dict[str, int]] = {}
+    started: ClassVar[list[tuple[str, list[str], object, dict | None]]] = []
+
+    def __init__(self, poll: float = 1.0) -> None:
+        self.procs: dict[str, list[str]] = {}
+        self.stopped = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    @property
+    def running(self) -> set[str]:
+        return set(self.procs)
+
+    def start(self, key, cmd, log=None, env=None) -> None:
+        FakeKids.started.append((key, cmd, log, env))
+        self.procs[key] = cmd
+
+    def wait(self):
+        done = [(k, FakeKids.codes.get(k, 0)) for k in self.procs]
+        self.procs.clear()
+        return done
+
+
+@pytest.fixture
+def fake_kids(monkeypatch):
+    import tdmpc2.stop
+
+    FakeKids.codes, FakeKids.started = {}, []
+    monkeypatch.setattr(tdmpc2.stop, "SideBySide", FakeKids)
+    return FakeKids
+
+
+def _parity_args(out: Path, runs: list[str], seeds=None, jobs: int = 1):
     import argparse
 
-    header = "step,agent_step,episode_reward,episode_success,elapsed_time,eval_episodes\n"
-    _write(tmp_path / "cartpole-swingup" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n100000,50000,800,0,9,10\n")
-    _write(tmp_path / "reacher-easy" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n")  # running
-    ran: list[list[str]] = []
-    monkeypatch.setattr(learning, "run_in_turn", ran.append)
-    args = argparse.Namespace(runs=["cartpole-swingup", "reacher-easy"], seeds=[1], out=str(tmp_path), overrides=[])
-    learning.parity(args)
-    assert [c[4] for c in ran] == ["task=reacher-easy"]
+    return argparse.Namespace(runs=runs, seeds=seeds, out=str(out), overrides=[], jobs=jobs)
+
+
+HEADER = "step,agent_step,episode_reward,episode_success,elapsed_time,eval_episodes\n"
+
+
+def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, fake_kids, capsys):
+    """A finished run keeps no checkpoint, so its command would start it over: the runner skips it."""
+    _write(tmp_path / "cartpole-swingup" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n100000,50000,800,0,9,10\n")
+    _write(tmp_path / "reacher-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")  # running
+    learning.parity(_parity_args(tmp_path, ["cartpole-swingup", "reacher-easy"], seeds=[1]))
+    assert [c[1][4] for c in fake_kids.started] == ["task=reacher-easy"]
+    assert fake_kids.started[0][2] is None  # one run at a time: its output on the console
     assert "complete (evaluated at 100,000 frames), skipped" in capsys.readouterr().out
     assert not (tmp_path / "cartpole-swingup" / "1" / "1" / "machine.jsonl").exists()
+    assert (tmp_path / "reacher-easy" / "1" / "1" / "machine.jsonl").is_file()
+
+
+def test_parity_runs_seed_2_only_where_seed_1_finished_short(learning, tmp_path, monkeypatch, fake_kids):
+    ref = tmp_path / "reference"
+    _write(ref / "tdmpc2" / "cartpole-swingup.csv", "step,reward,seed\n0,1,1\n100000,790,1\n")  # pass at 711
+    _write(ref / "tdmpc2" / "cup-catch.csv", "step,reward,seed\n0,1,1\n100000,900,1\n")  # pass at 810
+    monkeypatch.setattr(learning, "REFERENCE", ref)
+    out = tmp_path / "parity"
+    _write(out / "cartpole-swingup" / "1" / "1" / "eval.csv", HEADER + "100000,50000,700,0,9,10\n")  # short
+    _write(out / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "100000,50000,950,0,9,10\n")  # passes
+    learning.parity(_parity_args(out, ["cartpole-swingup", "cup-catch", "reacher-easy"]))
+    keys = [k for k, *_ in fake_kids.started]
+    assert keys == ["cartpole-swingup/1/2", "reacher-easy/1/1"]
+    assert "seed=2" in fake_kids.started[0][1]
+
+
+def test_parity_jobs_start_runs_in_progress_first_side_by_side(learning, tmp_path, fake_kids, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    _write(tmp_path / "cup-catch" / "1" / "1" / "models" / "checkpoint.pt", "")  # in progress
+    learning.parity(_parity_args(tmp_path, ["reacher-easy", "finger-spin", "cup-catch"], seeds=[1], jobs=2))
+    started = fake_kids.started
+    assert [k for k, *_ in started] == ["cup-catch/1/1", "reacher-easy/1/1", "finger-spin/1/1"]
+    assert started[0][2] == tmp_path / "cup-catch" / "1" / "1" / "train.log"  # side by side: output to files
+    import os
+
+    assert started[0][3]["OMP_NUM_THREADS"] == str(max(1, (os.cpu_count() or 1) // 2))
+
+
+def test_parity_leaves_a_run_held_elsewhere_and_goes_on_after_a_failure(learning, tmp_path, fake_kids, capsys):
+    from tdmpc2.runs import RunLock
+
+    held = RunLock(tmp_path / "reacher-easy" / "1" / "1")  # another process training it
+    fake_kids.codes = {"cup-catch/1/1": 1}
+    try:
+        with pytest.raises(SystemExit, match="failed: cup-catch/1/1"):
+            learning.parity(_parity_args(tmp_path, ["reacher-easy", "cup-catch", "finger-spin"], seeds=[1], jobs=2))
+    finally:
+        held.release()
+    assert [k for k, *_ in fake_kids.started] == ["cup-catch/1/1", "finger-spin/1/1"]
+    out = capsys.readouterr().out
+    assert "reacher-easy/1/1: another process is training it, left to it" in out
+    assert "cup-catch/1/1: failed with exit code 1 (see its train.log)" in out
 
 
 def test_signals_figure_draws_each_runs_training_log(learning, tmp_path):

@@ -646,3 +646,76 @@ def test_benchmark_scripts_pass_a_stop_on_once_and_do_not_start_the_next_run(tmp
     assert (tmp_path / "first" / "stopped").read_text() == "1"  # one signal, and the stop completed
     assert not (tmp_path / "second").exists()
     assert f"stopped ({signal.Signals(signum).name}); rerun the same command to continue" in out
+
+
+def test_runs_side_by_side_all_get_one_stop_and_nothing_new_starts(tmp_path):
+    """stop.SideBySide (benchmarks/learning.py parity --jobs N): a signal to the script reaches every running child
+    once; the script waits for their safe stops and starts nothing more."""
+    child = tmp_path / "child.py"
+    child.write_text(_CHILD)
+    script = (
+        "import sys\n"
+        "from tdmpc2.stop import SideBySide\n"
+        "with SideBySide(poll=0.05) as kids:\n"
+        f"    kids.start('a', [sys.executable, {str(child)!r}, {str(tmp_path / 'a')!r}])\n"
+        f"    kids.start('b', [sys.executable, {str(child)!r}, {str(tmp_path / 'b')!r}],\n"
+        f"               log={str(tmp_path / 'b.log')!r})\n"
+        "    ended = []\n"
+        "    while kids.running:\n"
+        "        ended += kids.wait()\n"
+        "    if not kids.stopped:\n"
+        f"        kids.start('c', [sys.executable, {str(child)!r}, {str(tmp_path / 'c')!r}])\n"
+        "print(kids.stopped, sorted(ended))\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    for _ in range(3000):
+        if (tmp_path / "a" / "started").is_file() and (tmp_path / "b" / "started").is_file():
+            break
+        threading.Event().wait(0.01)
+    os.kill(parent.pid, signal.SIGTERM)
+    out, _ = parent.communicate(timeout=60)
+    assert parent.returncode == 0
+    assert (tmp_path / "a" / "stopped").read_text() == (tmp_path / "b" / "stopped").read_text() == "1"
+    assert not (tmp_path / "c").exists()
+    assert out.strip() == "SIGTERM [('a', 0), ('b', 0)]"
+
+
+def test_a_second_trainer_on_a_busy_run_folder_is_refused_until_the_first_returns(tmp_path, capsys):
+    """Two processes appending to one run's logs, buffer and checkpoints would corrupt it: the second stops at
+    once, naming the holder; once the first has returned, the same command resumes."""
+    from tdmpc2.cli import main
+    from tdmpc2.runs import RunInUseError
+
+    work = tmp_path / "run"
+    first = trainer_for(work, "save_buffer=true")
+    with pytest.raises(RunInUseError, match=rf"{work} is in use: pid {os.getpid()} on .* is training in it"):
+        trainer_for(work)
+    args = ["train", *tiny_overrides(), *RUN, f"work_dir={work}", "resume=true"]
+    assert main(args) == 2
+    assert "is in use" in capsys.readouterr().err
+    result = first.train()
+    assert result.step == 200 and not result.interrupted
+    again = trainer_for(work, "steps=240", "resume=true")  # free again: resumes from final state's checkpoint
+    assert again.step == 200
+    assert again.train().step == 240
+
+
+def test_the_os_frees_a_killed_runs_folder(tmp_path):
+    """flock is released by the OS when its process dies, even by SIGKILL: no stale lock to clean up."""
+    from tdmpc2.runs import RunInUseError, RunLock
+
+    code = ("import sys, time; from pathlib import Path; from tdmpc2.runs import RunLock; "
+            "lock = RunLock(Path(sys.argv[1])); print('held', flush=True); time.sleep(600)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(RunInUseError, match=f"pid {proc.pid} "):
+            RunLock(tmp_path)
+    finally:
+        proc.kill()
+        proc.wait()
+    lock = RunLock(tmp_path)
+    assert lock.held
+    lock.release()
+    lock.release()  # idempotent
+    assert not lock.held

@@ -30,7 +30,7 @@ from .envs import MissingExtraError, make_env
 from .envs.multitask import MultitaskEnv
 from .evaluation import evaluate_tasks, normalized_score
 from .logger import CountProgress, CSVLog, Logger, note_once
-from .runs import MetricSums, NonFiniteError, TrainResult, _metric_means, eval_seed, set_seed
+from .runs import MetricSums, NonFiniteError, RunLock, TrainResult, _metric_means, eval_seed, set_seed
 from .stop import StopRequest
 
 DATASET_URL = "https://huggingface.co/datasets/nicklashansen/tdmpc2/resolve/main/{name}/chunk_{i}.pt"
@@ -203,6 +203,20 @@ class OfflineTrainer:
         self.rank = self.dist.rank if self.dist is not None else 0
         if self.dist is not None:
             self.stop.defer(self.dist.any_rank, announce=self.dist.is_main)
+        # One training process per run folder, held until train() returns (rank 0 alone writes to it).
+        self._lock = RunLock(self.run_dir) if self.rank == 0 else None
+        try:
+            self._build(cfg, max_rows)
+        except BaseException:
+            self._release()
+            raise
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+
+    def _build(self, cfg: Config, max_rows: int | None) -> None:
+        """The rest of ``__init__``, once the run folder is held: env, agent, dataset, resume, logs."""
         set_seed(distributed.rank_seed(cfg.seed, self.rank))
         env, self.spec = make_env(cfg)  # evaluation env; its sub-envs are built when first evaluated
         if not isinstance(env, MultitaskEnv):  # make_env builds one for every task set
@@ -332,6 +346,13 @@ class OfflineTrainer:
 
     # -- loop ------------------------------------------------------------------------------------------------
     def train(self) -> TrainResult:
+        """Train to ``steps`` updates (or until a stop); the run folder is given up when it returns."""
+        try:
+            return self._train()
+        finally:
+            self._release()
+
+    def _train(self) -> TrainResult:
         cfg, agent, stop = self.cfg, self.agent, self.stop
         self._t0 = time.time()
         metrics = MetricSums()

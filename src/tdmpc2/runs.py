@@ -1,11 +1,15 @@
 """What the online and offline trainers share about a run: its result (:class:`TrainResult`), seeding
 (:func:`set_seed`, :func:`reset_seed`), the observation-to-tensor conversion, the non-finite checks
-(:class:`NonFiniteError`, :func:`nonfinite_parts`) and the running sums of update metrics (:class:`MetricSums`)."""
+(:class:`NonFiniteError`, :func:`nonfinite_parts`), the running sums of update metrics (:class:`MetricSums`) and
+the hold of a run folder by one process (:class:`RunLock`)."""
 
 from __future__ import annotations
 
+import datetime
 import math
+import os
 import random
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,6 +17,7 @@ import numpy as np
 import torch
 
 from .agent import TDMPC2
+from .config import ConfigError
 
 
 def set_seed(seed: int) -> None:
@@ -40,6 +45,60 @@ class TrainResult:
     run_dir: Path | None = None
     interrupted: bool = False  # stopped by a signal (or StopRequest.request) before the end
     forced: bool = False  # stopped at once by a second signal: nothing was saved at that moment
+
+
+class RunInUseError(ConfigError):
+    """A second training process was started on a run folder that one is training in."""
+
+
+class RunLock:
+    """One training process's hold of its run folder, so that a second ``tdmpc2 train`` on the same folder (the
+    same command in another terminal, a scheduler's requeue while the first job still runs) stops at once, naming
+    the holder, instead of both appending to its logs, replay buffer and checkpoints.
+
+    An OS file lock (``flock``) on ``<folder>/.lock``: the OS releases it when the process ends, however it ends,
+    so a killed run leaves nothing stale to clean up. Where the platform or file system has no ``flock``
+    (Windows, some network mounts), no lock is taken. The file holds the holder's pid, host and start time, for
+    the message."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: Path) -> None:
+        self._file = None
+        try:
+            import fcntl
+        except ImportError:  # no flock here
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        f = open(folder / self.NAME, "a+")  # held open: the lock lives as long as the file
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # held by another open file: another process (or trainer) is in this folder
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            f.close()
+            raise RunInUseError(f"{folder} is in use: {holder} is training in it. Wait for it or stop it (Ctrl-C, "
+                                "SIGTERM: it checkpoints), then rerun with resume=true; or give this run another "
+                                "work_dir / exp_name") from None
+        except OSError:  # a file system without locks (some network mounts): go on unguarded, as without flock
+            f.close()
+            return
+        f.seek(0)
+        f.truncate()
+        since = datetime.datetime.now().isoformat(timespec="seconds")
+        f.write(f"pid {os.getpid()} on {socket.gethostname()} since {since}\n")
+        f.flush()
+        self._file = f
+
+    def release(self) -> None:
+        """Give the folder up (closing the file releases the lock); idempotent."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    @property
+    def held(self) -> bool:
+        return self._file is not None
 
 
 class NonFiniteError(RuntimeError):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -158,8 +159,6 @@ def run_child(cmd: list[str]) -> tuple[int, str | None]:
         (the child's exit code, the name of the first signal forwarded to it or None): a caller that runs several
         commands in turn stops after a child that was stopped, instead of starting the next.
     """
-    import subprocess
-
     proc = subprocess.Popen(cmd, start_new_session=True)
     got: list[str] = []
 
@@ -187,3 +186,65 @@ def run_in_turn(cmd: list[str]) -> None:
         raise SystemExit(rc)
     if rc != 0:
         raise SystemExit(f"command failed with exit code {rc}: {' '.join(cmd)}")
+
+
+class SideBySide:
+    """Commands run side by side (benchmarks: several training runs on one machine), each in its own process
+    group, with SIGINT and SIGTERM to this process forwarded to every running one, one for one, as
+    :func:`run_child` does for one child. Used as a context manager (the forwarding is on inside it)::
+
+        with SideBySide() as kids:
+            kids.start("a", cmd_a)
+            kids.start("b", cmd_b, log=Path("b.log"))
+            while kids.running:
+                for key, rc in kids.wait():
+                    ...
+
+    ``stopped``: the first signal forwarded (None while none came); a caller starts nothing new once it is set.
+    """
+
+    def __init__(self, poll: float = 1.0) -> None:
+        self.poll = poll  # seconds between looks at the children (a benchmark's runs take hours)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.stopped: str | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> SideBySide:
+        self._previous = {s: signal.signal(s, self._forward) for s in SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def _forward(self, signum: int, _frame: object) -> None:
+        self.stopped = self.stopped or signal.Signals(signum).name
+        for proc in list(self.procs.values()):
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signum)
+
+    @property
+    def running(self) -> set[str]:
+        return set(self.procs)
+
+    def start(self, key: str, cmd: list[str], log: os.PathLike | None = None, env: dict | None = None) -> None:
+        """Start ``cmd`` under ``key``; its output goes to the file ``log`` (appended) or, without one, to this
+        process's stdout and stderr."""
+        out = open(log, "ab") if log is not None else None  # the child writes to it
+        try:
+            self.procs[key] = subprocess.Popen(cmd, start_new_session=True, stdout=out,
+                                               stderr=subprocess.STDOUT if out else None, env=env)
+        finally:
+            if out is not None:
+                out.close()  # the child holds its own descriptor
+
+    def wait(self) -> list[tuple[str, int]]:
+        """Wait until at least one child has ended; returns the (key, exit code) of those that have."""
+        while True:
+            ended = [(k, p.poll()) for k, p in self.procs.items()]
+            done = [(k, rc) for k, rc in ended if rc is not None]
+            if done or not self.procs:
+                for k, _ in done:
+                    del self.procs[k]
+                return done
+            time.sleep(self.poll)  # resumes after a handled signal (PEP 475)

@@ -22,6 +22,7 @@ from .logger import Logger
 from .runs import (
     MetricSums,
     NonFiniteError,
+    RunLock,
     TrainResult,
     _metric_means,
     eval_seed,
@@ -147,6 +148,16 @@ class OnlineTrainer:
         self._all_can_sample = False  # data-parallel: every rank's buffer holds a full slice (then stays so)
         self.rank_dir = self.run_dir if self.rank == 0 else self.run_dir / f"rank{self.rank}"
         self.state_path = self.rank_dir / "models" / CHECKPOINT_NAME  # rank 0: ckpt_path
+        # One training process per run folder (each rank its own), held until train() returns.
+        self._lock = RunLock(self.rank_dir)
+        try:
+            self._build(cfg, pretrained)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _build(self, cfg: Config, pretrained: dict | None) -> None:
+        """The rest of ``__init__``, once the run folder is held: envs, agent, buffer, resume, logger."""
         set_seed(self.seed)
         # Env i: make_env seed and action-space seed cfg.seed + i (N = 1: exactly the single env of before).
         self.envs = make_vector_env(cfg if self.rank == 0 else cfg.replace(seed=self.seed))
@@ -494,6 +505,13 @@ class OnlineTrainer:
                              "episodes")
 
     def train(self) -> TrainResult:
+        """Train to ``steps`` agent steps (or until a stop); the run folder is given up when it returns."""
+        try:
+            return self._train()
+        finally:
+            self._lock.release()
+
+    def _train(self) -> TrainResult:
         cfg, agent, envs, N = self.cfg, self.agent, self.envs, self.num_envs
         self._t0 = time.time()
         stop = self.stop
