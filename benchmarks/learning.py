@@ -156,6 +156,8 @@ def parity(args: argparse.Namespace) -> None:
         while True:
             free = 0 if kids.stopped else jobs - len(kids.running)
             for key, work, cmd in next_runs(entries, args.seeds, out, ran, free, say):
+                if kids.stopped:
+                    break  # a stop came meanwhile: nothing new starts
                 ran.add(key)
                 work.mkdir(parents=True, exist_ok=True)
                 with open(work / "machine.jsonl", "a") as f:

@@ -207,6 +207,7 @@ class SideBySide:
         self.poll = poll  # seconds between looks at the children (a benchmark's runs take hours)
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopped: str | None = None
+        self._signum = 0  # the first signal's number
         self._previous: dict = {}
 
     def __enter__(self) -> SideBySide:
@@ -219,6 +220,7 @@ class SideBySide:
 
     def _forward(self, signum: int, _frame: object) -> None:
         self.stopped = self.stopped or signal.Signals(signum).name
+        self._signum = self._signum or signum
         for proc in list(self.procs.values()):
             with contextlib.suppress(ProcessLookupError):
                 proc.send_signal(signum)
@@ -237,6 +239,9 @@ class SideBySide:
         finally:
             if out is not None:
                 out.close()  # the child holds its own descriptor
+        if self._signum:  # a stop came while it was being started: it gets it too
+            with contextlib.suppress(ProcessLookupError):
+                self.procs[key].send_signal(self._signum)
 
     def wait(self) -> list[tuple[str, int]]:
         """Wait until at least one child has ended; returns the (key, exit code) of those that have."""
