@@ -159,21 +159,10 @@ def run_child(cmd: list[str]) -> tuple[int, str | None]:
         (the child's exit code, the name of the first signal forwarded to it or None): a caller that runs several
         commands in turn stops after a child that was stopped, instead of starting the next.
     """
-    proc = subprocess.Popen(cmd, start_new_session=True)
-    got: list[str] = []
-
-    def forward(signum: int, _frame: object) -> None:
-        got.append(signal.Signals(signum).name)
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signum)
-
-    previous = {s: signal.signal(s, forward) for s in SIGNALS}
-    try:
-        rc = proc.wait()  # resumes after each handled signal (PEP 475)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return rc, got[0] if got else None
+    with SideBySide(poll=0.1) as kids:
+        kids.start("child", cmd)
+        ended = kids.wait()  # the one child, once it has ended
+    return ended[0][1], kids.stopped
 
 
 def run_in_turn(cmd: list[str]) -> None:
