@@ -193,6 +193,27 @@ def test_export_cuts_episodes_into_rows_and_rolls_out_checkpoints(online_run, tm
     assert [s["kind"] for s in ds.meta["sources"]] == ["run", "rollouts"]
 
 
+def test_diagnose_reads_a_runs_buffer_against_its_model_without_writing(online_run):
+    """benchmarks/diagnose.py: per stored episode the true return (from the buffer), the reward model's error and
+    Q against its bootstrapped return; the run folder is left as it was."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose", Path(__file__).parents[1] / "benchmarks" / "diagnose.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    files = sorted(p for p in online_run.rglob("*") if p.is_file())
+    before = [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files]
+    rows = diag.diagnose(online_run)
+    reward = _run_rows(online_run, "reward")
+    assert [(r["episode"], r["steps"]) for r in rows] == [(0, 500), (1, 500)]
+    assert [round(r["return"], 3) for r in rows] == [round(float(reward[1:501].sum()), 3),
+                                                    round(float(reward[502:1002].sum()), 3)]
+    assert all(np.isfinite([r[c] for c in diag.COLUMNS]).all() and r["reward_err"] >= 0 for r in rows)
+    text = diag.summary(rows)
+    assert "return >= median (1 episodes)" in text and "return < median (1 episodes)" in text
+    assert [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files] == before
+
+
 def _stopped_run(tmp_path: Path) -> Path:
     """A cartpole-swingup run folder as a stop and resume leave it: its buffer holds a whole episode (500 steps),
     the 120 steps of the one the stop cut short (not terminated), then another whole one."""

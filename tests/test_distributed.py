@@ -306,6 +306,13 @@ def test_sigterm_to_the_job_stops_every_rank_at_one_safe_point_and_resumes(tmp_p
     changed = [k for k, v in final["agent"]["model"].items() if not torch.equal(v, stopped_weights[k])]
     assert any(k.startswith("encoder") for k in changed) and any(k.startswith("pi_net") for k in changed)
     assert not (tmp_path / "rank1" / "eval.csv").exists() and not (tmp_path / "rank1" / "config.json").exists()
+    # Rank 1 logs its own episodes and losses (its own batches) beside its state, across the stop and resume.
+    r0, r1 = _rows(tmp_path / "train.csv"), _rows(tmp_path / "rank1" / "train.csv")
+    assert [r["agent_step"] for r in r1] == [r["agent_step"] for r in r0]  # lockstep, 40-step episodes
+    assert int(r1[-1]["agent_step"]) > t0["step"]  # rows of the resumed part too
+    losses = [(a["consistency_loss"], b["consistency_loss"]) for a, b in zip(r0, r1, strict=True)
+              if a.get("consistency_loss")]
+    assert losses and any(a != b for a, b in losses)
 
 
 @pytest.mark.slow

@@ -697,6 +697,8 @@ def test_a_second_trainer_on_a_busy_run_folder_is_refused_until_the_first_return
     assert result.step == 200 and not result.interrupted
     again = trainer_for(work, "steps=240", "resume=true")  # free again: resumes from final state's checkpoint
     assert again.step == 200
+    with pytest.raises(RunInUseError):  # a second train() takes the folder again: now held by the other trainer
+        first.train()
     assert again.train().step == 240
 
 

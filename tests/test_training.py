@@ -201,8 +201,11 @@ def test_describe_from_task_set_facts(capsys):
 @pytest.mark.slow
 def test_pixel_observations_train(tmp_path):
     """obs=rgb: 64x64 renders with 3 stacked frames through the conv encoder; updates run and change weights."""
-    args = [*tiny_overrides(num_channels=8, latent_dim=128), "obs=rgb", "task=cartpole-swingup", "steps=503",
-            "seed_steps=501", "eval_freq=100000", "eval_episodes=1", f"work_dir={tmp_path}"]
+    # render=fast: the same observation path at a fraction of the rendering cost (test_render.py covers both);
+    # a short seed phase: updates start when the first episode ends (step 500), 20 pretraining updates then.
+    args = [*tiny_overrides(num_channels=8, latent_dim=128), "obs=rgb", "render=fast", "task=cartpole-swingup",
+            "steps=503", "seed_steps=20", "eval_freq=100000", "eval_episodes=0", "final_eval_episodes=0",
+            f"work_dir={tmp_path}"]
     trainer = OnlineTrainer(parse_overrides(args))
     assert trainer.spec.obs_shape == (9, 64, 64)
     before = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}

@@ -243,6 +243,13 @@ class Config:
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
+    @classmethod
+    def from_saved(cls, saved: dict[str, Any]) -> Config:
+        """The configuration recorded by a run (its config.json, or a checkpoint's ``config``): keys of other
+        versions that this one does not have are left out."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in saved.items() if k in known})
+
 
 CHOICES: dict[str, tuple[Any, ...]] = {
     "obs": ("state", "rgb"),

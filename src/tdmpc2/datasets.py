@@ -28,7 +28,6 @@ dummies (zero in exported data), which sampling never reads. Offline training ma
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import mmap
 import os
@@ -1032,8 +1031,7 @@ def export_rollouts(ex: _Exporter, ckpt_path: Path, episodes: int, seed: int, ex
         raise DatasetError(f"checkpoints: {ckpt_path} records no configuration (an official checkpoint): export "
                            "takes checkpoints written by tdmpc2 train")
     task = _single_task(str(ckpt_path), saved)
-    known = {f.name for f in dataclasses.fields(Config)}
-    cfg = parse_overrides([], base=Config(**{k: v for k, v in saved.items() if k in known}), device=device,
+    cfg = parse_overrides([], base=Config.from_saved(saved), device=device,
                           compile=False, progress=False, seed=seed)
     set_seed(seed)
     env, spec = make_env(cfg, seed=seed)

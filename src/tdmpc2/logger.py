@@ -122,15 +122,16 @@ class Logger:
     """Writes ``eval.csv`` (``step`` = environment frames, as in the published results), ``train.csv`` (every
     loss, gradient norm and throughput, once per episode), ``config.json``, and optional TensorBoard/W&B.
 
-    ``rank`` > 0 (the other processes of a data-parallel run, :mod:`tdmpc2.distributed`): writes nothing, shows no
-    progress, and prints only warnings, prefixed ``rank <r>:``; rank 0 logs for the run."""
+    ``rank`` > 0 (the other processes of a data-parallel run, :mod:`tdmpc2.distributed`): writes only its own
+    ``train.csv`` (its episodes and its batches' losses) into ``run_dir`` (the trainer gives it the rank's folder),
+    shows no progress, and prints only warnings, prefixed ``rank <r>:``; rank 0 logs for the run."""
 
     def __init__(self, cfg: Config, run_dir: Path, total_steps: int, action_repeat: int,
                  resume_step: int | None = None, unit: str = "agent steps", has_success: bool = True,
                  rank: int = 0, eval_resume_step: int | None = None) -> None:
         self.rank = rank
         if rank != 0:
-            cfg = cfg.replace(save_csv=False, tensorboard=False, enable_wandb=False, progress=False)
+            cfg = cfg.replace(tensorboard=False, enable_wandb=False, progress=False)
         self.cfg = cfg
         # Whether the domain reports success (Meta-World, MyoSuite, ManiSkill): only then does the console table
         # have a success column (eval.csv keeps its columns either way).
@@ -140,7 +141,7 @@ class Logger:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.total_steps = total_steps
         self.action_repeat = action_repeat
-        self.eval_log = CSVLog(run_dir / "eval.csv", list(EVAL_FIELDS)) if cfg.save_csv else None
+        self.eval_log = CSVLog(run_dir / "eval.csv", list(EVAL_FIELDS)) if cfg.save_csv and rank == 0 else None
         self.train_log = CSVLog(run_dir / "train.csv") if cfg.save_csv else None
         # A fresh run (None) starts empty files; a resumed one drops the rows a killed process wrote after the
         # checkpoint. The evaluation rows kept are those the checkpoint records (``eval_resume_step``: its last

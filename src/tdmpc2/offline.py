@@ -346,7 +346,10 @@ class OfflineTrainer:
 
     # -- loop ------------------------------------------------------------------------------------------------
     def train(self) -> TrainResult:
-        """Train to ``steps`` updates (or until a stop); the run folder is given up when it returns."""
+        """Train to ``steps`` updates (or until a stop); the run folder is given up when it returns (and taken
+        again by a later call)."""
+        if self._lock is not None:
+            self._lock.acquire()
         try:
             return self._train()
         finally:

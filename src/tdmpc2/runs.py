@@ -12,6 +12,7 @@ import random
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import torch
@@ -64,11 +65,20 @@ class RunLock:
     NAME = ".lock"
 
     def __init__(self, folder: Path) -> None:
-        self._file = None
+        self.folder = folder
+        self._file: IO[str] | None = None
+        self.acquire()
+
+    def acquire(self) -> None:
+        """Take the folder (done by the constructor; again after :meth:`release`, e.g. a trainer whose ``train()``
+        is called a second time). Raises :class:`RunInUseError` when another process or object holds it."""
+        if self._file is not None:
+            return
         try:
             import fcntl
         except ImportError:  # no flock here
             return
+        folder = self.folder
         folder.mkdir(parents=True, exist_ok=True)
         f = open(folder / self.NAME, "a+")  # held open: the lock lives as long as the file
         try:

@@ -1,0 +1,155 @@
+"""What a run's world model believes about the episodes it learned from: per stored episode, the reward model's
+error and the value it assigns, against what the episode actually returned. For a run that learns slower than the
+published curves (a shortfall is a bug until shown otherwise), this separates a wrong reward model, a value that
+does not follow the data, and data that has not reached the rewarded states yet.
+
+    python benchmarks/diagnose.py RUN_DIR [--checkpoint PATH] [--episodes 20] [--csv OUT.csv]
+
+Read-only (the run may be training: its files are read, never written). Uses the run's latest checkpoint
+(``models/checkpoint.pt``, else ``models/final.pt``) and its saved replay buffer (``save_buffer=true``), on the
+float32 eager path. Per episode (the last ``--episodes`` stored):
+
+* ``return``: the episode's sum of rewards; ``steps``;
+* ``reward_err``: mean |decoded reward prediction - reward| over its steps (the prediction for (z_t, a_t));
+* ``q``: mean of Q(z_t, pi(z_t)) (the two-member average) over its rows;
+* ``target``: mean over its steps of the bootstrapped discounted return r_t + g r_{t+1} + ... + g^(T-t) V(z_T), with
+  V(z_T) = Q(z_T, pi(z_T)) at its last row (so a truncated episode is not counted as ending): what Q should be
+  near if it follows this episode's data under the behaviour that collected it;
+* ``q_last``: mean Q over the episode's last 50 rows (where a hovering or failing episode spends its time).
+
+Then: the mean of each over the episodes with return at or above the median and below it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+COLUMNS = ("episode", "steps", "return", "reward_err", "q", "target", "q_last")
+
+
+def load_agent(run: Path, checkpoint: Path | None):
+    """(agent, config) of a run's checkpoint on the float32 eager path."""
+    from tdmpc2 import checkpoint as ckpt_io
+    from tdmpc2.agent import TDMPC2
+    from tdmpc2.config import Config
+    from tdmpc2.envs import make_env
+
+    path = checkpoint or next((p for p in (run / "models" / "checkpoint.pt", run / "models" / "final.pt")
+                               if p.is_file()), None)
+    if path is None:
+        raise SystemExit(f"{run} has no models/checkpoint.pt or models/final.pt")
+    ckpt = ckpt_io.load_file(path)
+    cfg = Config.from_saved(ckpt["config"]).replace(compile=False, fused_kernels=False, dtype="float32",
+                                                    device="cpu")
+    _, spec = make_env(cfg)
+    agent = TDMPC2(cfg, spec)
+    agent.model.load_state_dict(ckpt["agent"]["model"])
+    agent.scale.load_state_dict(ckpt["agent"]["scale"])
+    agent.model.eval()
+    return agent, cfg
+
+
+def stored(run: Path) -> tuple[dict[str, np.ndarray], list[tuple[int, int, int]], int]:
+    """The buffer's fields (read-only maps), its episodes as (id, first row, rows) and its frame-stack depth."""
+    from tdmpc2.carry import stored_episodes
+
+    store = run / "buffer"
+    meta_path = store / "store.json"
+    if not meta_path.is_file():
+        raise SystemExit(f"{run} has no saved replay buffer (buffer/store.json): trained with save_buffer=false")
+    meta = json.loads(meta_path.read_text())
+    fields = {k: np.memmap(store / f"{k}.bin", dtype=np.dtype(d), mode="r", shape=(int(meta["capacity"]), *shape))
+              for k, (d, shape) in meta["fields"].items()}
+    episodes = sorted(stored_episodes(np.asarray(fields.pop("row_episode"))))
+    return fields, episodes, int(meta.get("frames", 1))
+
+
+def episode_obs(fields: dict[str, np.ndarray], start: int, n: int, frames: int):
+    """(n, *obs) observations of an episode's rows (pixel stacks rebuilt from newest-frame storage)."""
+    import torch
+
+    from tdmpc2.buffer import _stack_frames
+
+    obs = torch.from_numpy(np.array(fields["obs"][start:start + n]))
+    if frames == 1:
+        return obs if obs.dtype == torch.uint8 else obs.float()
+    rows = torch.arange(n).view(n, 1)
+    return _stack_frames(obs, rows, np.array([0]), frames)[:, 0]
+
+
+def diagnose(run: Path, checkpoint: Path | None = None, episodes: int = 20) -> list[dict[str, float]]:
+    """One row per episode (the last ``episodes`` stored), columns :data:`COLUMNS` (module docstring)."""
+    import torch
+
+    agent, _ = load_agent(run, checkpoint)
+    model = agent.model
+    if not isinstance(agent.discount, float):
+        raise SystemExit(f"{run} is a multitask run: diagnose reads single-task runs")
+    gamma = agent.discount
+    fields, eps, frames = stored(run)
+    out = []
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for eid, start, n in eps[-episodes:]:
+            if n < 2:
+                continue
+            z = model.encode(episode_obs(fields, start, n, frames))  # (n, L)
+            a = torch.from_numpy(np.array(fields["action"][start + 1:start + n])).float()  # (n-1, A)
+            r = np.array(fields["reward"][start + 1:start + n], dtype=np.float64).reshape(-1)  # (n-1,)
+            pred = model.reward_value(z[:-1], a).squeeze(-1).double().numpy()
+            pi, _ = model.pi(z)
+            q = model.q_value(z, pi, reduce="avg").squeeze(-1).double().numpy()  # (n,)
+            target = np.empty(n - 1)
+            acc = q[-1]
+            for t in range(n - 2, -1, -1):
+                acc = r[t] + gamma * acc
+                target[t] = acc
+            out.append({"episode": eid, "steps": n - 1, "return": float(r.sum()),
+                        "reward_err": float(np.abs(pred - r).mean()), "q": float(q.mean()),
+                        "target": float(target.mean()), "q_last": float(q[-50:].mean())})
+    return out
+
+
+def summary(rows: list[dict[str, float]]) -> str:
+    """The rows as a table, then the means of the better and the worse half by return."""
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for r in rows:
+        lines.append("| " + " | ".join(f"{r[c]:.0f}" if c in ("episode", "steps") else f"{r[c]:.3g}"
+                                       for c in COLUMNS) + " |")
+    if rows:
+        med = float(np.median([r["return"] for r in rows]))
+        for name, part in (("return >= median", [r for r in rows if r["return"] >= med]),
+                           ("return < median", [r for r in rows if r["return"] < med])):
+            if part:
+                means = {c: np.mean([r[c] for r in part]) for c in COLUMNS[2:]}
+                lines.append(f"{name} ({len(part)} episodes): " + ", ".join(f"{c} {v:.3g}" for c, v in means.items()))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run", type=Path, help="the run folder (work_dir)")
+    p.add_argument("--checkpoint", type=Path, help="another checkpoint of the run (default: its latest)")
+    p.add_argument("--episodes", type=int, default=20, help="the last N stored episodes")
+    p.add_argument("--csv", type=Path, help="also write the rows here")
+    args = p.parse_args()
+    rows = diagnose(args.run, args.checkpoint, args.episodes)
+    print(summary(rows))
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()
