@@ -130,7 +130,8 @@ def parity(args: argparse.Namespace) -> None:
     training (its folder's lock is held) is left to it. Every start or resume appends the machine's facts to
     ``machine.jsonl`` in the run directory. With ``--jobs`` above 1 each run's output goes to ``train.log`` in its
     folder and each child gets ``OMP_NUM_THREADS`` = cores / jobs unless it is set. SIGINT/SIGTERM reach every
-    running child, which checkpoints; nothing new starts then, and rerunning the command continues."""
+    running child, which checkpoints; nothing new starts then, and rerunning the command continues. A pixel run that
+    ends or stops gets its buffer packed (:func:`pack_frames`), so its folder can travel without its frames."""
     import json
     import os
 
@@ -145,6 +146,7 @@ def parity(args: argparse.Namespace) -> None:
     said: set[str] = set()
     failed: list[str] = []
     ran: set[str] = set()  # each run starts once here (one that ended short of 100k frames is not restarted)
+    folders: dict[str, Path] = {}
     codes: list[int] = []
 
     def say(line: str) -> None:
@@ -164,9 +166,12 @@ def parity(args: argparse.Namespace) -> None:
                     f.write(json.dumps(machine_facts()) + "\n")
                 print("$", " ".join(cmd), flush=True)
                 kids.start(key, [*cmd, *args.overrides], log=work / "train.log" if jobs > 1 else None, env=env)
+                folders[key] = work
             if not kids.running:
                 break
             for key, rc in kids.wait():
+                if key.split("/")[0].endswith("-rgb") and (folders[key] / "buffer" / "obs.bin").is_file():
+                    pack_frames(folders[key], env)
                 codes.append(rc)
                 if rc != 0 and not kids.stopped:
                     failed.append(key)
@@ -178,6 +183,66 @@ def parity(args: argparse.Namespace) -> None:
         raise SystemExit(max(codes, default=0))
     if failed:
         raise SystemExit(f"failed: {', '.join(failed)}")
+
+
+def pack_frames(work: Path, env: dict[str, str]) -> None:
+    """``tdmpc2 buffer pack`` a pixel run that ended or stopped, so that its folder can be carried without its
+    frames (``buffer/obs.bin``, 12 KB per agent step): a resume elsewhere renders them again. Output to train.log."""
+    import subprocess
+
+    with open(work / "train.log", "a") as log:
+        rc = subprocess.call([sys.executable, "-m", "tdmpc2", "buffer", "pack", str(work)], stdout=log,
+                             stderr=subprocess.STDOUT, env=env)
+    print(f"{work}: buffer packed" if rc == 0 else f"{work}: buffer pack failed ({rc}, see its train.log): keep "
+          "buffer/obs.bin with it", flush=True)
+
+
+def run_files(work: Path, task: str, obs: str) -> tuple[list[Path], list[Path]]:
+    """(paths to commit, paths to take out of git) that carry the parity run in ``work`` to another machine: its
+    logs and settings; in progress its latest checkpoint and its replay buffer (a pixel run's without its frames,
+    ``buffer/obs.bin``, once packed: see :func:`pack_frames`); complete its final model and buffer, its checkpoint no
+    longer needed. Never ``checkpoint.prev.pt`` (the checkpoint before the latest)."""
+    logs = [work / f for f in ("eval.csv", "train.csv", "config.json", "machine.jsonl") if (work / f).is_file()]
+    evals = read_eval(work / "eval.csv", metric_for(task)) if (work / "eval.csv").is_file() else {}
+    complete = PARITY_FRAMES in evals
+    buffer = work / "buffer"
+    store = sorted(p for p in buffer.iterdir() if p.is_file() and (p.suffix in (".bin", ".json"))) \
+        if buffer.is_dir() else []
+    if obs == "rgb" and (buffer / "frames.json").is_file():
+        store = [p for p in store if p.name != "obs.bin"]
+    models = work / "models"
+    add, drop = list(logs), []
+    if complete:
+        add += [p for p in (models / "final.pt",) if p.is_file()]
+        drop.append(models / "checkpoint.pt")
+    else:
+        add += [p for p in (models / "checkpoint.pt",) if p.is_file()]
+    # The checkpoint first: it indexes the buffer rows that exist when it is written.
+    return add + store, drop
+
+
+def files(args: argparse.Namespace) -> None:
+    """Print the git commands that commit every parity run's files (:func:`run_files`); a run that a process is
+    training is left out (its buffer is being written), with a line saying so."""
+    from tdmpc2.runs import RunInUseError, RunLock
+
+    out = Path(args.out)
+    for task, model_size, obs in PANEL:
+        base = parity_dir(out, task, model_size, obs, 0).parent
+        for work in sorted(d for d in base.iterdir() if d.is_dir()) if base.is_dir() else []:
+            try:
+                RunLock(work).release()
+            except RunInUseError:
+                print(f"# {work}: a process is training it now; stop it first (its buffer is being written)")
+                continue
+            if obs == "rgb" and (work / "buffer" / "obs.bin").is_file() \
+                    and not (work / "buffer" / "frames.json").is_file():
+                print(f"# {work}: not packed: run `tdmpc2 buffer pack {work}` first, or it travels without frames")
+            add, drop = run_files(work, task, obs)
+            if add:
+                print("git add -f " + " ".join(map(str, add)))
+            for p in drop:
+                print(f"git rm -q --cached --ignore-unmatch {p}")
 
 
 def next_runs(entries: list[tuple[str, int, str]], seeds: list[int] | None, out: Path, busy: set[str], n: int,
@@ -495,6 +560,12 @@ chance that the executed action is one of theirs). The first point after the 2,5
 
 {signals}
 
+What the world model believes about the episodes it learned from: `python benchmarks/diagnose.py <run folder>`
+prints, per stored episode, the reward model's error and the value Q(z, pi(z)) against the episode's own
+discounted return (bootstrapped at its last state), from the run's latest checkpoint and saved buffer (read-only,
+also while the run trains). A wrong reward model, a value that does not follow the data, or data that has not
+reached the rewarded states yet look different there.
+
 ## Reproduce
 
 The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
@@ -510,7 +581,10 @@ folder, is part of the run's state). Ctrl-C or SIGTERM to the script stops the r
 point, with a checkpoint, and starts no further run. A run folder is held by the process training in it, so a
 second runner on the same machine leaves that run alone. Results land in
 `benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`, `train.csv`, `config.json`,
-`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`. One run alone:
+`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`. To continue stopped runs
+on another machine through git, `python benchmarks/learning.py files` prints the commands that commit what they
+need (a run's latest checkpoint and replay buffer; a pixel run's buffer without its frames, which the resumed run
+renders again). One run alone:
 
 ```bash
 {commands}
@@ -727,6 +801,9 @@ def main() -> None:
     rep.add_argument("--parity", action="store_true", help="the learning-parity panel: write the results page")
     rep.add_argument("--page", default="docs/results.md")
     rep.add_argument("--plots", default="docs/results")
+    fil = sub.add_parser("files", help="print the git commands that commit the parity runs' files (logs; "
+                         "checkpoint and buffer of runs in progress; final model and buffer of complete ones)")
+    fil.add_argument("--out", default="benchmarks/results/parity")
     cmp = sub.add_parser("compare", help="two result directories side by side at common frames")
     cmp.add_argument("a")
     cmp.add_argument("b")
@@ -739,7 +816,7 @@ def main() -> None:
         if args.parity:
             parity_report(args)
             return
-    {"run": run, "parity": parity, "report": report, "compare": compare}[args.command](args)
+    {"run": run, "parity": parity, "report": report, "compare": compare, "files": files}[args.command](args)
 
 
 if __name__ == "__main__":

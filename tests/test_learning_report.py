@@ -243,3 +243,51 @@ def test_eval_spread_is_read_where_logged_and_drawn(learning, tmp_path):
     row = {"evals": evals, "model_size": 1, "seed": 1}
     assert learning._plot_parity("cartpole-swingup", "state", [row], tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 0
+
+
+def test_parity_packs_a_pixel_runs_buffer_when_it_ends(learning, tmp_path, fake_kids, monkeypatch):
+    """A pixel run that stops or ends gets `tdmpc2 buffer pack`, so its folder travels without its frames; a
+    state run's buffer is small and left as it is."""
+    packed = []
+    monkeypatch.setattr(learning, "pack_frames", lambda work, env: packed.append(work))
+    for run in ("finger-spin-rgb/5/1", "cup-catch/1/1"):
+        _write(tmp_path / run / "buffer" / "obs.bin", "")
+    learning.parity(_parity_args(tmp_path, ["finger-spin:5:rgb", "cup-catch"], seeds=[1]))
+    assert [k for k, *_ in fake_kids.started] == ["finger-spin-rgb/5/1", "cup-catch/1/1"]
+    assert packed == [tmp_path / "finger-spin-rgb" / "5" / "1"]
+
+
+def test_files_lists_what_carries_each_run_and_leaves_running_ones_alone(learning, tmp_path, capsys):
+    """In progress: logs, the latest checkpoint and the buffer (a packed pixel run's without obs.bin); complete: the
+    final model and buffer, and the checkpoint out of git; never checkpoint.prev.pt; a run being trained is left
+    out (its buffer is being written)."""
+    from tdmpc2.runs import RunLock
+
+    done = tmp_path / "cartpole-swingup" / "1" / "1"
+    _write(done / "eval.csv", HEADER + "0,0,30,0,10,3\n100000,50000,800,0,9,10\n")
+    pixels = tmp_path / "finger-spin-rgb" / "5" / "1"
+    _write(pixels / "eval.csv", HEADER + "0,0,30,0,10,3\n")
+    busy = tmp_path / "reacher-easy" / "1" / "1"
+    _write(busy / "eval.csv", HEADER + "0,0,30,0,10,3\n")
+    for run in (done, pixels, busy):
+        for f in ("train.csv", "models/checkpoint.pt", "models/checkpoint.prev.pt", "buffer/obs.bin",
+                  "buffer/action.bin", "buffer/store.json"):
+            _write(run / f, "")
+    _write(done / "models" / "final.pt", "")
+    _write(pixels / "buffer" / "frames.json", "{}")
+    hold = RunLock(busy)
+    try:
+        learning.files(_parity_args(tmp_path, []))
+    finally:
+        hold.release()
+    lines = capsys.readouterr().out.splitlines()
+    assert "checkpoint.prev" not in "\n".join(lines)
+    done_add = next(line for line in lines if line.startswith("git add -f") and "cartpole" in line).split()[3:]
+    assert done_add == [str(done / f) for f in ("eval.csv", "train.csv", "models/final.pt", "buffer/action.bin",
+                                                "buffer/obs.bin", "buffer/store.json")]
+    assert f"git rm -q --cached --ignore-unmatch {done / 'models' / 'checkpoint.pt'}" in lines
+    pixel_add = next(line for line in lines if line.startswith("git add -f") and "finger-spin-rgb" in line).split()[3:]
+    assert pixel_add == [str(pixels / f) for f in ("eval.csv", "train.csv", "models/checkpoint.pt",
+                                                   "buffer/action.bin", "buffer/frames.json", "buffer/store.json")]
+    assert any(line.startswith(f"# {busy}: a process is training it") for line in lines)
+    assert not any("reacher-easy" in line for line in lines if line.startswith("git"))

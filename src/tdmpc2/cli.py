@@ -12,7 +12,6 @@ Commands:
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from collections.abc import Sequence
 
@@ -85,8 +84,7 @@ def _evaluate(args: list[str]) -> int:
     ckpt = ckpt_io.load_file(cli.checkpoint)
     given = {a.split("=", 1)[0].removeprefix("--") for a in args}
     if "config" in ckpt:
-        saved = {k: v for k, v in ckpt["config"].items() if k in {f.name for f in dataclasses.fields(Config)}}
-        cfg = parse_overrides([], base=Config(**saved),
+        cfg = parse_overrides([], base=Config.from_saved(ckpt["config"]),
                               **{k: getattr(cli, k) for k in given if k != "model_size"},
                               **({"model_size": cli.model_size} if "model_size" in given else {}))
     else:  # official checkpoint: the command line says what it is (task, model_size, ...)
@@ -251,6 +249,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .datasets import main as dataset_main
 
             return dataset_main(args)
+        if command == "buffer":
+            from .carry import main as buffer_main
+
+            return buffer_main(args)
         if command == "embeddings":
             from .embeddings import main as embeddings_main
 

@@ -3,6 +3,10 @@ logging, checkpoints and resume."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -199,10 +203,13 @@ class OnlineTrainer:
         self._t0 = time.time()
         resume_step = None
         notes: list[str] = []  # said once the logger exists
+        if resuming and store is not None:
+            self._unpack_frames(store)
         if resuming:
             resume_step, notes = self._restore(self.ckpt_path)
         last_eval = max((e["agent_step"] for e in self.evals), default=-1) if resume_step is not None else None
-        self.logger = Logger(cfg, self.run_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step,
+        # Rank r > 0 writes its own train.csv into its folder (its episodes, its batches' losses); rank 0 the rest.
+        self.logger = Logger(cfg, self.rank_dir, cfg.steps, self.spec.action_repeat, resume_step=resume_step,
                              has_success=self.spec.has_success, rank=self.rank, eval_resume_step=last_eval)
         if resume_step is not None:
             self.logger.info(f"resumed from {self._resumed_from} at agent step {self.step:,} "
@@ -222,6 +229,27 @@ class OnlineTrainer:
                              f"{self.dist.world_size * cfg.batch_size}); rank r seeds seed + "
                              f"{distributed.RANK_SEED_STRIDE} r")
             self.agent.enable_distributed(self.dist)  # rank 0's weights everywhere
+
+    def _unpack_frames(self, store: Path) -> None:
+        """A pixel buffer carried without its frames (``tdmpc2 buffer pack``; :mod:`tdmpc2.carry`): render them
+        again from the stored actions before the buffer is loaded."""
+        from . import carry
+
+        if not carry.needs_unpack(store):
+            return
+        doc = json.loads((store / carry.FRAMES_FILE).read_text())
+        rows = sum(int(e["rows"]) for e in doc.get("episodes", []))
+        print(f"{store} has no obs.bin: re-rendering its {rows:,} frames from the stored actions "
+              f"({len(doc.get('episodes', []))} episodes, each checked against its hash) ...", file=sys.stderr,
+              flush=True)
+        settings = {f.name: getattr(self.cfg, f.name) for f in dataclasses.fields(self.cfg)}
+        ranks = self.dist.world_size if self.dist is not None else 1  # each rank unpacks its own buffer
+        try:
+            report = carry.unpack_store(store, settings, workers=max(1, (os.cpu_count() or 1) // ranks))
+        except carry.CarryError as e:
+            raise ConfigError(f"{e}. Without its frames the buffer cannot be used: restore obs.bin, or start the "
+                              "run again (resume=false)") from None
+        print(report.summary("unpacked"), file=sys.stderr, flush=True)
 
     @property
     def env(self) -> gym.Env:
@@ -505,7 +533,9 @@ class OnlineTrainer:
                              "episodes")
 
     def train(self) -> TrainResult:
-        """Train to ``steps`` agent steps (or until a stop); the run folder is given up when it returns."""
+        """Train to ``steps`` agent steps (or until a stop); the run folder is given up when it returns (and taken
+        again by a later call: a trainer can be trained on, e.g. after raising ``cfg.steps``)."""
+        self._lock.acquire()
         try:
             return self._train()
         finally:

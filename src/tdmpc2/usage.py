@@ -134,6 +134,16 @@ COMMANDS["dataset"] = (
     "chunks into the memory-mapped layout, which training reads without loading it into memory. `export` makes a "
     "dataset of a task set from finished online runs (their saved replay buffers) and/or fresh rollouts of "
     "checkpoints, with obs and actions zero-padded to the set's dims and the set's task ids.")
+COMMANDS["buffer"] = (
+    "tdmpc2 buffer {pack RUN_DIR | unpack RUN_DIR [workers=N]}",
+    "carry a pixel run's replay buffer without its frames",
+    "A DMControl pixel run (obs=rgb, save_buffer=true) keeps one frame per agent step in RUN_DIR/buffer/obs.bin, "
+    "hundreds of MB. `pack RUN_DIR` replays every stored episode from its reset seed and actions, checks that "
+    "each frame comes out equal, and writes buffer/frames.json (seeds and a hash per episode); the run folder can "
+    "then be copied or committed without obs.bin. `unpack RUN_DIR` renders obs.bin again and checks every hash, "
+    "with workers=N processes (default: one per CPU core); resume=true does it by itself when obs.bin is "
+    "missing. Needs the same renderer (MUJOCO_GL) and MuJoCo build as the packing machine: a mismatch is an "
+    "error, never different frames. Packing again replays only the new episodes.")
 ALIASES = {"eval": "evaluate"}
 
 
@@ -236,7 +246,7 @@ def command_help(command: str) -> str:
     command = ALIASES.get(command, command)
     usage, _, description = COMMANDS[command]
     out = [f"usage: {usage}", "", *textwrap.wrap(description, WIDTH), ""]
-    if command == "tasks":
+    if command in ("tasks", "buffer"):
         return "\n".join(out)
     if command == "dataset":  # its own keys only, per subcommand
         out.append("keys (key=default [allowed values] meaning):")
