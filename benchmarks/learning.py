@@ -98,13 +98,19 @@ def parse_entry(name: str) -> tuple[str, int, str]:
     return task, int(model_size), obs
 
 
-def machine_facts() -> dict:
-    """What a reader needs to compare wall times: CPU model, cores, vector extensions, torch version, date."""
+def machine_facts(work: Path | None = None) -> dict:
+    """What a reader needs to compare wall times and numerics: CPU model, cores, vector extensions, torch version,
+    date, the CPU default fast path's resolved numerics here (``numerics``: compile, dtype, fused_kernels: they
+    follow the CPU, so a run resumed on another machine can change them), and with ``work`` the agent step its
+    checkpoint resumes from (``from_agent_step``, 0 for a fresh start)."""
     import datetime
     import os
     import platform
 
     import torch
+
+    from tdmpc2.agent import resolve_fast_path
+    from tdmpc2.config import Config
 
     flags: set[str] = set()
     model = platform.processor()
@@ -117,8 +123,52 @@ def machine_facts() -> dict:
     except OSError:
         pass
     isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return {"date": datetime.datetime.now().isoformat(timespec="seconds"), "cpu": model, "cores": os.cpu_count(),
-            "isa": isa, "torch": torch.__version__, "omp_threads": os.environ.get("OMP_NUM_THREADS")}
+    fast = resolve_fast_path(Config(), torch.device("cpu"))
+    facts = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "cpu": model, "cores": os.cpu_count(),
+             "isa": isa, "torch": torch.__version__, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+             "numerics": {"compile": fast.compile, "dtype": fast.dtype, "fused_kernels": fast.fused_kernels}}
+    if work is not None:
+        facts["from_agent_step"] = checkpoint_step(work)
+    return facts
+
+
+def checkpoint_step(work: Path) -> int:
+    """The agent step a run's resume checkpoint holds (0: none, a fresh start)."""
+    import torch
+
+    from tdmpc2.checkpoint import checkpoint_exists
+
+    path = work / "models" / "checkpoint.pt"
+    if not checkpoint_exists(path):
+        return 0
+    try:
+        state = torch.load(path, map_location="cpu", mmap=True, weights_only=False)
+        return int(state["trainer"]["step"])
+    except Exception:  # unreadable or another layout: the trainer itself says what is wrong when it resumes
+        return 0
+
+
+def run_numerics(lines: list[dict]) -> str:
+    """The numerics a run trained with, from its ``machine.jsonl`` (one line per start), e.g.
+    ``float32 to 37,897 agent steps, then bfloat16``. Lines written before ``numerics`` was recorded are read by
+    the rule the CPU default follows (bfloat16 where the CPU has bf16 instructions, else float32)."""
+    segments: list[tuple[str, int | None]] = []
+    for m in lines:
+        numerics = m.get("numerics")
+        if numerics is None:
+            dtype = "bfloat16" if {"avx512_bf16", "amx_bf16"} & set(m.get("isa", [])) else "float32"
+        else:
+            dtype = numerics["dtype"]
+        if not segments or segments[-1][0] != dtype:
+            segments.append((dtype, m.get("from_agent_step")))
+    parts = []
+    for i, (dtype, _) in enumerate(segments):
+        if i + 1 < len(segments):
+            start = segments[i + 1][1]
+            parts.append(f"{dtype} to {start:,} agent steps" if start is not None else dtype)
+        else:
+            parts.append(("then " if parts else "") + dtype)
+    return ", ".join(parts) or "-"
 
 
 def parity(args: argparse.Namespace) -> None:
@@ -163,7 +213,7 @@ def parity(args: argparse.Namespace) -> None:
                 ran.add(key)
                 work.mkdir(parents=True, exist_ok=True)
                 with open(work / "machine.jsonl", "a") as f:
-                    f.write(json.dumps(machine_facts()) + "\n")
+                    f.write(json.dumps(machine_facts(work)) + "\n")
                 print("$", " ".join(cmd), flush=True)
                 kids.start(key, [*cmd, *args.overrides], log=work / "train.log" if jobs > 1 else None, env=env)
                 folders[key] = work
@@ -440,15 +490,15 @@ def parity_rows(out: Path) -> list[dict]:
                             if r.get("elapsed_time"):
                                 elapsed = max(elapsed or 0.0, float(r["elapsed_time"]))
                             frames = max(frames, int(float(r["step"])))
-            machine = None
+            machines: list[dict] = []
             if (run_dir / "machine.jsonl").is_file():
-                lines = (run_dir / "machine.jsonl").read_text().splitlines()
-                machine = json.loads(lines[-1]) if lines else None
+                machines = [json.loads(line) for line in (run_dir / "machine.jsonl").read_text().splitlines()
+                            if line.strip()]
             rows.append({"task": task, "model_size": model_size, "obs": obs, "seed": seed, "metric": metric,
                          "dir": run_dir,
                          "evals": evals, "final": ours[seed], "final_episodes": final[1] if final else None,
                          "frames": frames, "published": published, "elapsed": elapsed,
-                         "speed": run_speed(run_dir), "machine": machine, "started": bool(evals)})
+                         "speed": run_speed(run_dir), "machines": machines, "started": bool(evals)})
         status = verdict(task, ours, published) if published else "n/a"
         for r in rows:
             if (r["task"], r["model_size"], r["obs"]) == (task, model_size, obs):
@@ -482,7 +532,8 @@ def parity_report(args: argparse.Namespace) -> None:
     plots.mkdir(parents=True, exist_ok=True)
     rel = lambda path: Path(__import__("os").path.relpath(path, page.parent)).as_posix()
     table = ["| task | obs | model size | seed | ours at 100k frames | frames reached | published TD-MPC2 seeds at "
-             "100k | pass at | result | wall time | agent steps/s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "100k | pass at | result | wall time | agent steps/s | numerics |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r["metric"]
         pub = ", ".join(_fmt(m, v) for v in r["published"]) or "n/a"
@@ -491,7 +542,8 @@ def parity_report(args: argparse.Namespace) -> None:
         wall = f"{r['elapsed'] / 3600:.1f} h" if r["elapsed"] else "-"
         speed = f"{r['speed']:.1f}" if r["speed"] else "-"
         table.append(f"| {r['task']} | {r['obs']} | {r['model_size']} | {r['seed']} | {_fmt(m, r['final'])} | "
-                     f"{r['frames']:,} | {pub} | {threshold} | {result} | {wall} | {speed} |")
+                     f"{r['frames']:,} | {pub} | {threshold} | {result} | {wall} | {speed} | "
+                     f"{run_numerics(r['machines']) if r['machines'] else '-'} |")
     figures, signals = [], []
     for task, obs in dict.fromkeys((t, o) for t, _, o in PANEL):
         name = task + ("-rgb" if obs == "rgb" else "")
@@ -501,9 +553,8 @@ def parity_report(args: argparse.Namespace) -> None:
             figures.append(f"![{name}]({rel(path)})")
         if _plot_signals(name, ran, plots / f"{name}-signals.png"):
             signals.append(f"![{name} training signals]({rel(plots / f'{name}-signals.png')})")
-    machines = sorted({r["machine"]["cpu"] + f", {r['machine']['cores']} cores"
-                       + (f", {'/'.join(r['machine']['isa'])}" if r["machine"].get("isa") else "")
-                       for r in rows if r["machine"]})
+    machines = sorted({m["cpu"] + f", {m['cores']} cores" + (f", {'/'.join(m['isa'])}" if m.get("isa") else "")
+                       for r in rows for m in r["machines"]})
     commands = []
     for task, model_size, obs in PANEL:
         entry = task if (model_size, obs) == (1, "state") else f"{task}:{model_size}" + (":rgb" if obs == "rgb" else "")
@@ -527,16 +578,19 @@ where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and
 
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
-process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machine below. The state runs use
+process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machines below. The state runs use
 the 1M model (model_size=1; walker-run also the 5M model) against the published curves of 5M models; the pixel
 run uses the 5M model, as the published pixel curves do: the conv encoder's 512 features need latent_dim 512,
 which the 1M preset does not have (nor can the reference run pixels at model_size=1).
 Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs; a run
-still in progress shows the frames it has reached and its wall time so far.
+still in progress shows the frames it has reached and its wall time so far. A run stopped and continued later
+(from its checkpoint, as any run can be) may continue on another machine; `numerics` says what the CPU default
+fast path used in each part of a run (compile with float32, or with bfloat16 autocast where the CPU has bf16
+instructions: the default follows the CPU), from the run's `machine.jsonl`.
 
 {table}
 
-Machine: {machines}.
+Machines: {machines}.
 
 ## Curves
 

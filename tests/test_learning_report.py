@@ -172,7 +172,25 @@ def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, 
     assert fake_kids.started[0][2] is None  # one run at a time: its output on the console
     assert "complete (evaluated at 100,000 frames), skipped" in capsys.readouterr().out
     assert not (tmp_path / "cartpole-swingup" / "1" / "1" / "machine.jsonl").exists()
-    assert (tmp_path / "reacher-easy" / "1" / "1" / "machine.jsonl").is_file()
+    import json
+
+    facts = json.loads((tmp_path / "reacher-easy" / "1" / "1" / "machine.jsonl").read_text())
+    assert facts["from_agent_step"] == 0  # no checkpoint: a fresh start
+    assert facts["numerics"]["dtype"] in ("float32", "bfloat16")
+
+
+def test_run_numerics_names_each_part_of_a_run_continued_elsewhere(learning):
+    """machine.jsonl has one line per start; the results page says which numerics trained which part."""
+    old_avx2 = {"cpu": "x", "cores": 2, "isa": ["avx2"]}  # written before numerics were recorded: inferred
+    bf16 = {"cpu": "y", "cores": 2, "isa": ["avx2", "avx512f", "avx512_bf16"],
+            "numerics": {"compile": True, "dtype": "bfloat16", "fused_kernels": True}}
+    assert learning.run_numerics([old_avx2, old_avx2]) == "float32"
+    assert learning.run_numerics([old_avx2, {**bf16, "from_agent_step": 37897}]) == (
+        "float32 to 37,897 agent steps, then bfloat16")
+    assert learning.run_numerics([old_avx2, bf16]) == "float32, then bfloat16"  # start step unknown
+    assert learning.run_numerics([{**bf16, "from_agent_step": 0}, {**old_avx2, "numerics": {"dtype": "float32"},
+                                                                   "from_agent_step": 100}]) == (
+        "bfloat16 to 100 agent steps, then float32")
 
 
 def test_parity_runs_seed_2_only_where_seed_1_finished_short(learning, tmp_path, monkeypatch, fake_kids):
