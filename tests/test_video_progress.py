@@ -77,8 +77,9 @@ def test_offline_training_with_save_video_writes_an_mp4(dataset, tmp_path):  # n
 
 @pytest.mark.slow
 def test_evaluate_prints_a_progress_line_per_episode(video_run, capsys):
+    # save_video=false: the run recorded videos, which evaluate would render at full size (not what is tested)
     code = main(["evaluate", f"checkpoint={video_run / 'models' / 'final.pt'}", "eval_episodes=2",
-                 "progress=true"])
+                 "progress=true", "save_video=false"])
     err = capsys.readouterr().err
     assert code == 0
     lines = [line for line in err.splitlines() if line.startswith("eval episode")]
