@@ -620,6 +620,28 @@ discounted return (bootstrapped at its last state), from the run's latest checkp
 also while the run trains). A wrong reward model, a value that does not follow the data, or data that has not
 reached the rewarded states yet look different there.
 
+## Findings
+
+**reacher-easy, seed 1 (674 at 100k frames): planning loses to the policy prior on this model.** On the same 10
+initial states as its 100k-frame evaluation (`seed=339331735`, the seed that evaluation used), the finished model
+scores 951.5 (754 to 995) acting with its policy prior alone, and 670.5 with planning on the float32 path (three
+episodes at 0), as on the default bfloat16 path in the run (674):
+
+```bash
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+    seed=339331735 mpc=false dtype=float32 compile=false  # policy prior alone: 951.5
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+    seed=339331735 dtype=float32 compile=true             # planning, float32: 670.5
+```
+
+`benchmarks/diagnose.py` on the same model: about a fifth of the last training episodes fail too (returns 0 to
+94), and on them Q stays at 160-170 for the whole episode against a bootstrapped return of 29-50, while the reward
+model is right (error below 0.05). Q is overestimated on the states where the arm stalls, and the planner (512
+sampled action sequences scored by predicted reward plus Q) finds those overestimates, where the policy, trained
+on the data's own states, does not. The 1M model has 2 Q-functions (the 5M model of the published curves has 5),
+so its TD targets and its planning are far less pessimistic; seed 2 is running, and the 5M model on this task is
+the next comparison.
+
 ## Reproduce
 
 The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
