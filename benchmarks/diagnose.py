@@ -60,15 +60,14 @@ def load_agent(run: Path, checkpoint: Path | None):
 
 def stored(run: Path) -> tuple[dict[str, np.ndarray], list[tuple[int, int, int]], int]:
     """The buffer's fields (read-only maps), its episodes as (id, first row, rows) and its frame-stack depth."""
-    from tdmpc2.carry import stored_episodes
+    from tdmpc2.carry import store_rows, stored_episodes
 
     store = run / "buffer"
     meta_path = store / "store.json"
     if not meta_path.is_file():
         raise SystemExit(f"{run} has no saved replay buffer (buffer/store.json): trained with save_buffer=false")
     meta = json.loads(meta_path.read_text())
-    fields = {k: np.memmap(store / f"{k}.bin", dtype=np.dtype(d), mode="r", shape=(int(meta["capacity"]), *shape))
-              for k, (d, shape) in meta["fields"].items()}
+    fields = {k: store_rows(store, meta, k) for k in meta["fields"]}
     episodes = sorted(stored_episodes(np.asarray(fields.pop("row_episode"))))
     return fields, episodes, int(meta.get("frames", 1))
 

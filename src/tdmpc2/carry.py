@@ -71,7 +71,7 @@ def _store_meta(store: Path) -> dict[str, Any]:
     return meta
 
 
-def _rows(store: Path, meta: dict[str, Any], key: str) -> np.memmap:
+def store_rows(store: Path, meta: dict[str, Any], key: str) -> np.memmap:
     """Field ``key`` of the store, mapped read-only: (capacity, *shape)."""
     dtype, shape = meta["fields"][key]
     return np.memmap(store / f"{key}.bin", dtype=np.dtype(dtype), mode="r", shape=(int(meta["capacity"]), *shape))
@@ -165,9 +165,9 @@ def pack_store(store: Path, saved: dict[str, Any], rank: int = 0,
     meta = _store_meta(store)
     if not (store / "obs.bin").is_file():
         raise CarryError(f"{store} has no obs.bin to pack (unpack it first: tdmpc2 buffer unpack)")
-    obs, actions = _rows(store, meta, "obs"), _rows(store, meta, "action")
+    obs, actions = store_rows(store, meta, "obs"), store_rows(store, meta, "action")
     row_episode = np.fromfile(store / "row_episode.bin", dtype=np.int64)
-    old = _read_frames_file(store)
+    old = read_frames_file(store)
     known = {(e["id"], e["start"], e["rows"]): e for e in old.get("episodes", [])} if old else {}
     env_seeds = _env_seeds(saved, rank)
     next_reset = [0] * len(env_seeds)  # per env: the reset count after the last matched episode
@@ -235,7 +235,7 @@ def pack_store(store: Path, saved: dict[str, Any], rank: int = 0,
                        time.time() - t0)
 
 
-def _read_frames_file(store: Path) -> dict[str, Any] | None:
+def read_frames_file(store: Path) -> dict[str, Any] | None:
     path = store / FRAMES_FILE
     if not path.is_file():
         return None
@@ -254,7 +254,7 @@ def _render_episodes(store: Path, saved: dict[str, Any], episodes: list[dict[str
     """Render ``episodes`` (entries of frames.json) into ``store``'s ``obs.bin.tmp`` rows (each process its own
     rows of the one file) and check their hashes: (episodes done, "" or the first mismatch's message)."""
     meta = _store_meta(store)
-    actions = _rows(store, meta, "action")
+    actions = store_rows(store, meta, "action")
     dtype, shape = meta["fields"]["obs"]
     obs = np.memmap(store / "obs.bin.tmp", dtype=np.dtype(dtype), mode="r+", shape=(int(meta["capacity"]), *shape))
     replayer = _Replayer(saved)
@@ -282,7 +282,7 @@ def unpack_store(store: Path, saved: dict[str, Any], progress: Callable[[str], N
     reference rendering on a CPU renderer)."""
     t0 = time.time()
     meta = _store_meta(store)
-    doc = _read_frames_file(store)
+    doc = read_frames_file(store)
     if doc is None:
         raise CarryError(f"{store} has no {FRAMES_FILE}: it was not packed (tdmpc2 buffer pack)")
     if doc.get("task") != saved.get("task") or doc.get("render") != saved.get("render"):

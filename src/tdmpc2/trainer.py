@@ -4,7 +4,6 @@ logging, checkpoints and resume."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -237,12 +236,12 @@ class OnlineTrainer:
 
         if not carry.needs_unpack(store):
             return
-        doc = json.loads((store / carry.FRAMES_FILE).read_text())
+        doc = carry.read_frames_file(store) or {}
         rows = sum(int(e["rows"]) for e in doc.get("episodes", []))
         print(f"{store} has no obs.bin: re-rendering its {rows:,} frames from the stored actions "
               f"({len(doc.get('episodes', []))} episodes, each checked against its hash) ...", file=sys.stderr,
               flush=True)
-        settings = {f.name: getattr(self.cfg, f.name) for f in dataclasses.fields(self.cfg)}
+        settings = dataclasses.asdict(self.cfg)
         ranks = self.dist.world_size if self.dist is not None else 1  # each rank unpacks its own buffer
         try:
             report = carry.unpack_store(store, settings, workers=max(1, (os.cpu_count() or 1) // ranks))
