@@ -18,6 +18,18 @@ float32 eager path. Per episode (the last ``--episodes`` stored):
 * ``q_last``: mean Q over the episode's last 50 rows (where a hovering or failing episode spends its time).
 
 Then: the mean of each over the episodes with return at or above the median and below it.
+
+``--planning SEED`` instead plays one evaluation episode (reset seed SEED, as ``evaluate`` resets episode i with
+seed + i) with planning, and every ``--every`` agent steps compares two H-step action sequences from the current
+state: the planner's plan (the action it executes, then the rest of its mean) and the policy prior's (the prior's
+mean action, closed loop in the real environment). For each: the planner's value estimate (``model``: predicted
+rewards plus discounted Q, averaged over 8 draws of the policy's terminal action) and what it really returns when
+executed and then handed to the prior's mean (``real``: discounted, ``--handover`` agent steps, the environment's
+state restored afterwards). Then the episode's return with planning and with the prior's mean alone from the same
+initial state. A planner that rates its plan at least as high as the prior's, whose plan really does as well when
+carried out, yet whose episode returns far less than the prior's, defers: executing only the first action and
+replanning does not move the system the way the plan said. DMControl tasks (their physics state is saved and
+restored).
 """
 
 from __future__ import annotations
@@ -118,6 +130,109 @@ def diagnose(run: Path, checkpoint: Path | None = None, episodes: int = 20) -> l
     return out
 
 
+def _physics(env):
+    """The dm_control physics under our wrappers, or None."""
+    e = env
+    for _ in range(16):
+        for name in ("physics", "_physics"):
+            if hasattr(e, name):
+                return getattr(e, name)
+        e = getattr(e, "env", None) or getattr(e, "_env", None)
+        if e is None:
+            return None
+    return None
+
+
+def planning(run: Path, seed: int, checkpoint: Path | None = None, every: int = 25, handover: int = 60,
+             steps: int | None = None) -> dict:
+    """The ``--planning`` comparison (module docstring): {"rows": [{step, plan_model, plan_real, prior_model,
+    prior_real}, ...], "planned_return", "prior_return", "steps"}."""
+    import torch
+
+    from tdmpc2.envs import make_env
+    from tdmpc2.runs import to_tensor
+
+    agent, cfg = load_agent(run, checkpoint)
+    if not isinstance(agent.discount, float):
+        raise SystemExit(f"{run} is a multitask run: diagnose reads single-task runs")
+    model, gamma, H = agent.model, agent.discount, cfg.horizon
+    if cfg.obs != "state":
+        raise SystemExit("--planning reads state-observation runs (a pixel observation stacks past frames)")
+    env, _ = make_env(cfg, seed=seed)
+    sim, _ = make_env(cfg, seed=seed)  # the branches run here: the episode's env is never stepped off its path
+    physics, sim_physics = _physics(env), _physics(sim)
+    if physics is None or sim_physics is None:
+        raise SystemExit(f"{cfg.task}: --planning needs a DMControl task (it copies the physics state)")
+
+    def branch():
+        """``sim`` at the episode's current state: reset with the episode's seed (the same task draws, e.g. the
+        target) and step counters at 0, then the episode's physics state copied over."""
+        sim.reset(seed=seed)
+        sim_physics.set_state(physics.get_state())
+        sim_physics.forward()
+        return sim
+
+    def prior_mean(obs) -> np.ndarray:
+        with torch.no_grad():
+            return model.pi(model.encode(to_tensor(obs).unsqueeze(0)))[1]["mean"][0].numpy()
+
+    def real(obs, seq: np.ndarray) -> float:
+        """Discounted return of ``seq`` then the prior's mean for ``handover`` agent steps in total."""
+        e, ret, disc = branch(), 0.0, 1.0
+        for k in range(handover):
+            obs, r, terminated, truncated, _ = e.step(seq[k] if k < len(seq) else prior_mean(obs))
+            ret, disc = ret + disc * float(r), disc * gamma
+            if terminated or truncated:
+                break
+        return ret
+
+    def model_value(obs, seq: np.ndarray, draws: int = 8) -> float:
+        with torch.no_grad():
+            z = model.encode(to_tensor(obs).unsqueeze(0)).unsqueeze(1).expand(1, draws, -1)
+            acts = torch.as_tensor(seq, dtype=torch.float32).view(H, 1, 1, -1).expand(H, 1, draws, -1)
+            return float(agent.planner.estimate_value(model, z, acts.contiguous(), None, gamma).mean())
+
+    def prior_sequence(obs) -> np.ndarray:
+        """The prior mean's H actions, closed loop from the current state."""
+        e, seq = branch(), []
+        for _ in range(H):
+            seq.append(prior_mean(obs))
+            obs, *_ = e.step(seq[-1])
+        return np.stack(seq)
+
+    torch.manual_seed(0)
+    limit = steps or 10**9
+    obs, _ = env.reset(seed=seed)
+    rows, planned, t, done = [], 0.0, 0, False
+    while not done and t < limit:
+        action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True)[0].numpy()
+        if t % every == every // 2:
+            plan = agent.plan_mean[:, 0].numpy().copy()  # (H, A): this step's plan; its first action is executed
+            plan[0] = action
+            with torch.random.fork_rng():  # the comparison's draws leave the episode's random stream as it was
+                prior = prior_sequence(obs)
+                rows.append({"step": t, "plan_model": model_value(obs, plan), "plan_real": real(obs, plan),
+                             "prior_model": model_value(obs, prior), "prior_real": real(obs, prior)})
+        obs, r, terminated, truncated, _ = env.step(action)
+        planned, t, done = planned + float(r), t + 1, terminated or truncated
+    obs, _ = env.reset(seed=seed)
+    prior_ret, k, done = 0.0, 0, False
+    while not done and k < t:
+        obs, r, terminated, truncated, _ = env.step(prior_mean(obs))
+        prior_ret, k, done = prior_ret + float(r), k + 1, terminated or truncated
+    return {"rows": rows, "planned_return": planned, "prior_return": prior_ret, "steps": t}
+
+
+def planning_summary(res: dict) -> str:
+    cols = ("step", "plan_model", "plan_real", "prior_model", "prior_real")
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(f"{r[c]:.0f}" if c == "step" else f"{r[c]:.1f}" for c in cols) + " |"
+              for r in res["rows"]]
+    lines.append(f"return over {res['steps']} agent steps: {res['planned_return']:.0f} with planning, "
+                 f"{res['prior_return']:.0f} with the policy prior's mean alone")
+    return "\n".join(lines)
+
+
 def summary(rows: list[dict[str, float]]) -> str:
     """The rows as a table, then the means of the better and the worse half by return."""
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
@@ -140,7 +255,14 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, help="another checkpoint of the run (default: its latest)")
     p.add_argument("--episodes", type=int, default=20, help="the last N stored episodes")
     p.add_argument("--csv", type=Path, help="also write the rows here")
+    p.add_argument("--planning", type=int, metavar="SEED", help="compare the planner's plans with the policy "
+                   "prior's on one evaluation episode reset with this seed (see the module docstring)")
+    p.add_argument("--every", type=int, default=25, help="--planning: agent steps between comparisons")
+    p.add_argument("--handover", type=int, default=60, help="--planning: agent steps of each real return")
     args = p.parse_args()
+    if args.planning is not None:
+        print(planning_summary(planning(args.run, args.planning, args.checkpoint, args.every, args.handover)))
+        return
     rows = diagnose(args.run, args.checkpoint, args.episodes)
     print(summary(rows))
     if args.csv:

@@ -396,3 +396,26 @@ def test_offline_updates_on_the_exported_dataset_change_the_weights(exported, tm
     emb0, emb1 = before["task_emb.weight"], after["task_emb.weight"]
     assert not torch.equal(emb0[CARTPOLE], emb1[CARTPOLE]) and torch.equal(emb0[0], emb1[0])
 
+
+
+def test_diagnose_planning_compares_plans_on_branches_that_leave_the_episode_alone(online_run):
+    """benchmarks/diagnose.py --planning: at every comparison step the planner's plan and the prior's sequence get
+    the model's value and a real return from a copy of the state; the episode itself (its return with planning)
+    is the same with and without the comparisons, and the run folder is left as it was."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose", Path(__file__).parents[1] / "benchmarks" / "diagnose.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    files = sorted(p for p in online_run.rglob("*") if p.is_file())
+    before = [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files]
+    res = diag.planning(online_run, seed=7, every=5, handover=8, steps=12)
+    assert res["steps"] == 12 and [r["step"] for r in res["rows"]] == [2, 7]
+    for r in res["rows"]:
+        assert all(np.isfinite([r[c] for c in ("plan_model", "plan_real", "prior_model", "prior_real")]))
+        assert 0 <= r["plan_real"] <= 8 and 0 <= r["prior_real"] <= 8  # cartpole rewards are in [0, 2] per step
+    alone = diag.planning(online_run, seed=7, every=10**6, handover=8, steps=12)
+    assert alone["rows"] == [] and alone["planned_return"] == res["planned_return"]
+    assert alone["prior_return"] == res["prior_return"]
+    assert "with the policy prior's mean alone" in diag.planning_summary(res)
+    assert [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files] == before

@@ -372,3 +372,32 @@ def test_a_store_index_that_lost_every_episode_checkpoints_and_resumes_empty(tmp
     again = ReplayBuffer(8, horizon=1, batch_size=4, store=store)
     again.load_state_dict(first.state_dict())
     assert again.dropped_on_load == 0 and again.num_stored_episodes == 0 and len(again) == 0
+
+
+def test_store_files_replaced_under_a_running_buffer_are_written_again_at_flush(tmp_path, capsys):
+    """A checkout of a committed run folder replaces its store files under the training process (which keeps
+    writing to the unlinked ones): the next flush (every checkpoint) writes them again from memory and maps the
+    new files, so that the checkpoint's index and the rows on disk agree; later rows land in the new files."""
+    store = tmp_path / "buffer"
+    buf = ReplayBuffer(12, horizon=1, batch_size=4, store=store)
+    buf.add(episode(3, 0))
+    stale = {p.name: p.read_bytes() for p in store.iterdir()}
+    buf.add(episode(4, 1))
+    buf.flush()
+    for name, data in stale.items():  # what `git stash` does: new files with the old content
+        (store / name).unlink()
+        (store / name).write_bytes(data)
+    (store / "store.json").unlink()
+    buf.flush()
+    assert "written again from memory" in capsys.readouterr().err
+    rows = np.fromfile(store / "row_episode.bin", np.int64)
+    assert rows.tolist() == [1] * 4 + [2] * 5 + [0] * 3
+    assert json.loads((store / "store.json").read_text())["capacity"] == 12
+    buf.add(episode(2, 2))  # rows 9..11, written through the new maps
+    buf.flush()
+    assert capsys.readouterr().err == ""  # nothing replaced since
+    resumed = ReplayBuffer(12, horizon=1, batch_size=4, store=store)
+    resumed.load_state_dict(buf.state_dict())
+    assert resumed.dropped_on_load == 0 and len(resumed) == 12
+    assert torch.equal(resumed.episodes()[2]["obs"], episode(2, 2)["obs"])
+    assert torch.equal(resumed.episodes()[1]["obs"], episode(4, 1)["obs"])

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, Literal
 
@@ -58,6 +59,9 @@ class ReplayBuffer:
         self.frames = int(frames)
         self.store = None if store is None else Path(store)
         self._maps: dict[str, np.memmap] = {}
+        self._inodes: dict[str, int] = {}  # store only: the inode each file was mapped from (see flush)
+        self._fields: dict[str, tuple[str, list[int]]] = {}
+        self._meta_text = ""
         self._row_episode: torch.Tensor | None = None  # store only: episode id + 1 per row (0: never written)
         self.dropped_on_load = 0  # episodes of a loaded index whose rows had been overwritten
         self.has_weights = True  # False after loading a checkpoint that recorded no sampling weights
@@ -147,19 +151,66 @@ class ReplayBuffer:
                 if f.stat().st_size < size:
                     os.truncate(f, size)
         self._maps = {}
-        for k, (dtype, shape) in fields.items():
-            path = self.store / f"{k}.bin"
-            mode: Literal["r+", "w+"] = "r+" if reopen else "w+"
-            self._maps[k] = np.memmap(path, dtype=np.dtype(dtype), mode=mode, shape=(self.capacity, *shape))
-        meta_path.write_text(json.dumps(meta, indent=1) + "\n")
+        self._fields = fields
+        mode: Literal["r+", "w+"] = "r+" if reopen else "w+"
+        for k in fields:
+            self._map(k, mode)
+        self._meta_text = json.dumps(meta, indent=1) + "\n"
+        meta_path.write_text(self._meta_text)
+        self._adopt_maps()
+
+    def _map(self, key: str, mode: Literal["r+", "w+"]) -> None:
+        assert self.store is not None
+        path = self.store / f"{key}.bin"
+        dtype, shape = self._fields[key]
+        self._maps[key] = np.memmap(path, dtype=np.dtype(dtype), mode=mode, shape=(self.capacity, *shape))
+        self._inodes[key] = os.stat(path).st_ino
+
+    def _adopt_maps(self) -> None:
         tensors = {k: torch.from_numpy(m) for k, m in self._maps.items()}
         self._row_episode = tensors.pop("row_episode")
         self._data = tensors
 
     def flush(self) -> None:
-        """Write the store's dirty pages to disk (a checkpoint calls this before recording the index)."""
+        """Write the store's dirty pages to disk (a checkpoint calls this before recording the index).
+
+        A store file replaced or removed while the run trains (a ``git checkout`` or ``git stash`` of a run folder
+        that is committed, a sync tool) would leave this process writing to the old, unlinked file, and the next
+        resume would pair the checkpoint's index with someone else's rows. So each file is checked against the one
+        mapped: one that changed is written again from memory (atomically) and mapped anew, with a note."""
         for m in self._maps.values():
             m.flush()
+        if self.store is None:
+            return
+        replaced = []
+        for k, m in list(self._maps.items()):
+            path = self.store / f"{k}.bin"
+            try:
+                same = os.stat(path).st_ino == self._inodes[k]
+            except FileNotFoundError:
+                same = False
+            if same:
+                continue
+            self.store.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "wb") as f:
+                step = max(1, (64 << 20) // max(1, m[:1].nbytes))  # 64 MiB blocks: a pixel store can be GBs
+                for i in range(0, len(m), step):
+                    f.write(np.ascontiguousarray(m[i:i + step]).tobytes())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+            self._map(k, "r+")
+            replaced.append(path.name)
+        meta_path = self.store / "store.json"
+        if not meta_path.is_file() or meta_path.read_text() != self._meta_text:
+            meta_path.write_text(self._meta_text)
+            replaced.append(meta_path.name)
+        if replaced:
+            self._adopt_maps()
+            print(f"note: replay buffer files {', '.join(replaced)} in {self.store} were replaced or removed while "
+                  "this run was training (e.g. by git checkout/stash of the run folder); written again from memory",
+                  file=sys.stderr, flush=True)
 
     def add(self, episode: dict[str, torch.Tensor], weight: float = 1.0) -> None:
         """Add one finished episode: tensors with T+1 rows (keys obs, action, reward, terminated[, task]).
