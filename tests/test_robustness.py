@@ -721,3 +721,28 @@ def test_the_os_frees_a_killed_runs_folder(tmp_path):
     lock.release()
     lock.release()  # idempotent
     assert not lock.held
+
+
+def test_a_csv_log_replaced_under_a_run_is_written_again_whole(tmp_path):
+    """train.csv / eval.csv of a committed run folder replaced by an older version (git checkout/stash) while
+    the run trains: the next row rewrites the whole file from the rows in memory instead of appending to the old
+    content; removed, it is written again too."""
+    from tdmpc2.logger import CSVLog
+
+    path = tmp_path / "train.csv"
+    log = CSVLog(path)
+    for i in range(3):
+        log.append({"agent_step": i, "x": i * 10})
+    old = path.read_text()
+    log.append({"agent_step": 3, "x": 30})
+    path.unlink()
+    path.write_text(old)  # a checkout brings back the 3-row version
+    log.append({"agent_step": 4, "x": 40})
+    with open(path, newline="") as f:
+        assert [int(r["agent_step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3, 4]
+    path.unlink()
+    log.append({"agent_step": 5, "x": 50})
+    log.append({"agent_step": 6, "x": 60})  # appended normally again
+    with open(path, newline="") as f:
+        assert [int(r["agent_step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3, 4, 5, 6]
+    assert CSVLog(path).rows[-1] == {"agent_step": "6", "x": "60"}

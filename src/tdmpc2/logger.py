@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -71,18 +72,29 @@ class CountProgress:
 class CSVLog:
     """An append-only CSV file. Rows are appended and flushed one by one; a row cut short by a crash is dropped
     when the file is reopened, and on resume rows after the resumed step are dropped (they will be produced
-    again), by one atomic rewrite."""
+    again), by one atomic rewrite. The rows are also kept in memory: a file that changed since this log last
+    wrote it (replaced by a ``git checkout`` or ``git stash`` of a committed run folder, truncated, removed) is
+    written again whole instead of appended to, so no row is lost."""
 
     def __init__(self, path: Path, fields: list[str] | None = None, key: str = "agent_step") -> None:
         self.path = path
         self.fields = fields
         self.key = key  # the column that orders rows (offline logs: iteration)
         self.rows: list[dict[str, Any]] = []
+        self._stamp: tuple[int, int] | None = None  # (inode, size) of the file as this log last left it
         if path.is_file():
             with open(path, newline="") as f:
                 reader = csv.DictReader(f)
                 self.fields = list(reader.fieldnames or []) or self.fields
                 self.rows = [r for r in reader if None not in r.values() and None not in r]
+            self._stamp = self._stat()
+
+    def _stat(self) -> tuple[int, int] | None:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return None
+        return st.st_ino, st.st_size
 
     def truncate_after(self, step: int | None) -> None:
         """Keep rows whose ``key`` column is at most ``step`` (None: drop all) and rewrite the file atomically."""
@@ -97,8 +109,12 @@ class CSVLog:
             self._rewrite()  # header changed: rewrite once
             return
         self.rows.append(row)
+        if self._stamp is None or self._stat() != self._stamp:
+            self._rewrite()  # not the file this log wrote (see the class docstring)
+            return
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
+        self._stamp = self._stat()
 
     def _rewrite(self) -> None:
         buf = io.StringIO()
@@ -106,6 +122,7 @@ class CSVLog:
         writer.writeheader()
         writer.writerows(self.rows)
         atomic_write_text(buf.getvalue(), self.path)
+        self._stamp = self._stat()
 
 
 def wandb_names(cfg: Config) -> dict[str, Any]:
