@@ -618,7 +618,10 @@ What the world model believes about the episodes it learned from: `python benchm
 prints, per stored episode, the reward model's error and the value Q(z, pi(z)) against the episode's own
 discounted return (bootstrapped at its last state), from the run's latest checkpoint and saved buffer (read-only,
 also while the run trains). A wrong reward model, a value that does not follow the data, or data that has not
-reached the rewarded states yet look different there.
+reached the rewarded states yet look different there. With `--planning SEED` it plays one evaluation episode
+(reset with that seed) and compares, every `--every` steps, the planner's plan with the policy prior's own
+sequence: the model's value of each and what each really returns when carried out and then handed to the prior
+(on a copy of the simulator state), with the episode's return with planning and with the prior alone.
 
 ## Findings
 
@@ -636,11 +639,41 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/fin
 
 `benchmarks/diagnose.py` on the same model: about a fifth of the last training episodes fail too (returns 0 to
 94), and on them Q stays at 160-170 for the whole episode against a bootstrapped return of 29-50, while the reward
-model is right (error below 0.05). Q is overestimated on the states where the arm stalls, and the planner (512
-sampled action sequences scored by predicted reward plus Q) finds those overestimates, where the policy, trained
-on the data's own states, does not. The 1M model has 2 Q-functions (the 5M model of the published curves has 5),
-so its TD targets and its planning are far less pessimistic; seed 2 is running, and the 5M model on this task is
-the next comparison.
+model is right (error below 0.05).
+
+**What the planner does there.** In the first of those episodes (reset seed 339331735) the arm settles about 0.15
+from the target (its radius is 0.05) and stays there, with Q at 170-180 throughout. Handed over to the policy
+prior's mean at any of those states, the arm reaches the target within 3 to 4 agent steps, so Q is right about what
+the prior would do from there. `diagnose.py --planning` compares, every 50 steps, the planner's plan with the
+prior's own 3-step sequence: the model rates the plan at 196-197 and the prior's at 189-197, and carried out in
+full, then handed to the prior, both really return 60-64 (discounted over 60 agent steps: both reach the target);
+but only the plan's first action is executed, the next plan again settles for hovering, and the episode returns 0
+with planning against 961 with the prior's mean alone. Planner-only changes on the three failing episodes of the
+100k evaluation (reset seeds 339331735 + 0, 7, 8; one episode each, default fast path):
+
+| planning at evaluation | returns |
+|---|---|
+| default (6 MPPI iterations, horizon 3) | 0, 0, 0 |
+| the prior's 24 proposals from its mean instead of samples | 0, 0, 0 |
+| the prior's std capped at 1 (log_std <= 0) | 0, 0, 690 |
+| the min of the two Q-functions instead of their mean | 0, 0, 0 |
+| horizon 1 | 903, 588, 0 |
+| **1 MPPI iteration** | **842, 835, 846** |
+| no planning: the prior's samples (with its exploration noise) | 960, 969, 412 |
+
+Over all ten episodes, one iteration gives 933.5 (840 to 979; the default 670.5, the prior alone 951.5). The less
+the planner optimizes against the model, the better it does: with 6 iterations it converges on action sequences
+whose predicted return beats the prior's but that keep the arm hovering, an error of the 1M world model that the
+optimization finds (the planner follows the reference implementation step by step; bf16 is ruled out above, and
+neither the prior's proposals nor a more pessimistic Q change it). The paper's 6 iterations stay the default;
+`iterations=1` here is a diagnosis, not a fix. The 1M model has 2 Q-functions and a smaller dynamics model than the
+5M model of the published curves; seed 2 is running, and the 5M model on this task is the next comparison.
+
+```bash
+python benchmarks/diagnose.py benchmarks/results/parity/reacher-easy/1/1 --planning 339331735 --every 50
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+    seed=339331735 iterations=1   # 1 MPPI iteration: 933.5 (840 to 979)
+```
 
 ## Reproduce
 
