@@ -401,3 +401,14 @@ def test_store_files_replaced_under_a_running_buffer_are_written_again_at_flush(
     assert resumed.dropped_on_load == 0 and len(resumed) == 12
     assert torch.equal(resumed.episodes()[2]["obs"], episode(2, 2)["obs"])
     assert torch.equal(resumed.episodes()[1]["obs"], episode(4, 1)["obs"])
+
+
+def test_a_store_checkpointed_before_its_first_episode_writes_no_files(tmp_path):
+    store = tmp_path / "buffer"
+    buf = ReplayBuffer(12, horizon=1, batch_size=4, store=store)
+    state = buf.state_dict()  # a stop before the first episode ended
+    assert not store.exists() or not any(store.iterdir())
+    resumed = ReplayBuffer(12, horizon=1, batch_size=4, store=store)
+    resumed.load_state_dict(state)
+    resumed.add(episode(3, 0))
+    assert len(resumed) == 4

@@ -180,8 +180,8 @@ class ReplayBuffer:
         mapped: one that changed is written again from memory (atomically) and mapped anew, with a note."""
         for m in self._maps.values():
             m.flush()
-        if self.store is None:
-            return
+        if self.store is None or not self._maps:
+            return  # in memory, or nothing allocated yet (no episode added): no files to check
         replaced = []
         for k, m in list(self._maps.items()):
             path = self.store / f"{k}.bin"
