@@ -139,10 +139,11 @@ class Config:
     log_std_min: float = -10.0
     log_std_max: float = 2.0
     entropy_coef: float = 1e-4
-    # ours: the policy loss's entropy term. "reference": the published code's -A * pre-squash log-prob (spec §8.3,
-    # the default: what produced the published results); "squashed": -log pi(a|z) of the tanh-squashed policy (the
-    # entropy SAC and the paper's formula mean; about A times smaller, so entropy_coef may need retuning);
-    # "paper": the paper-era code's formula (spec §2.3). Upstream issues #44, #76.
+    # ours: the policy loss's entropy term. "reference" (the default): the current reference code's -A * pre-squash
+    # log-prob, where the tanh correction cancels (spec §2.3, §8.3); "squashed": -log pi(a|z) of the tanh-squashed
+    # policy (the entropy SAC and the paper's formula mean; about A times smaller, so entropy_coef may need
+    # retuning); "paper": the paper-era code's formula (spec §2.3: first commit b67b21c, the code the published
+    # curves date from), with the tanh correction at weight 1. Upstream issues #44, #76.
     entropy: str = "reference"
 
     # critic
