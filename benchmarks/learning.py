@@ -69,6 +69,9 @@ PANEL = [
     ("finger-spin", 1, "state"), ("pendulum-swingup", 1, "state"), ("finger-turn-easy", 1, "state"),
     ("walker-run", 1, "state"), ("walker-run", 5, "state"), ("mw-drawer-open", 1, "state"),
     ("finger-spin", 5, "rgb"),
+    # Beyond the ten: reacher-easy with the 5M model of the published curves, to tell the 1M model's planning
+    # failure on this task (results page, Findings) from a bug.
+    ("reacher-easy", 5, "state"),
 ]
 PARITY_FRAMES = 100_000
 PARITY_PROTOCOL = ["eval_freq=5000", "eval_episodes=3", "final_eval_episodes=10", "checkpoint_freq=2500"]
@@ -579,7 +582,8 @@ where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
 process with one thread (`OMP_NUM_THREADS=1`), two runs side by side on the machines below. The state runs use
-the 1M model (model_size=1; walker-run also the 5M model) against the published curves of 5M models; the pixel
+the 1M model (model_size=1; walker-run also the 5M model, and reacher-easy, beyond the ten runs, to tell its 1M
+shortfall from a bug) against the published curves of 5M models; the pixel
 run uses the 5M model, as the published pixel curves do: the conv encoder's 512 features need latent_dim 512,
 which the 1M preset does not have (nor can the reference run pixels at model_size=1).
 Wall time and agent steps/s (median over training episodes after the seed phase) are those of these runs; a run
