@@ -204,7 +204,9 @@ class ReplayBuffer:
             replaced.append(path.name)
         meta_path = self.store / "store.json"
         if not meta_path.is_file() or meta_path.read_text() != self._meta_text:
-            meta_path.write_text(self._meta_text)
+            from .checkpoint import atomic_write_text
+
+            atomic_write_text(self._meta_text, meta_path)
             replaced.append(meta_path.name)
         if replaced:
             self._adopt_maps()
