@@ -1,4 +1,4 @@
-"""The fused C++ LayerNorm + Mish and LayerNorm + SimNorm kernels (tdmpc2.kernels, ``fused_kernels=true``) against
+"""The fused C++ LayerNorm + Mish and LayerNorm + SimNorm kernels and the pixel shift (tdmpc2.kernels) against
 the plain torch code: forward and backward in float32 (to ~1e-6) and bfloat16 (to bf16 rounding), both group
 layouts, row lengths that are not a multiple of the vector width, dropout with the documented hash mask, and whole
 agents (plan and update) eagerly and compiled."""
@@ -134,6 +134,67 @@ def test_fused_model_uses_both_kernels(monkeypatch):
         model.next(z, torch.zeros(4, 1))
     # encoder: num_enc_layers - 1 hidden layers (at least one) and its output; dynamics: two hidden layers, output
     assert calls == {"ln_mish": max(cfg.num_enc_layers - 1, 1) + 2, "ln_simnorm": 2}
+
+
+def torch_shift(x: torch.Tensor, shifts: torch.Tensor, pad: int) -> torch.Tensor:
+    """Replicate padding, then per image the crop at (sy, sx): the definition of the shift, written plainly."""
+    xp = F.pad(x.float(), (pad,) * 4, mode="replicate")
+    h, w = x.shape[-2:]
+    return torch.stack([xp[i, :, sy:sy + h, sx:sx + w] for i, (sx, sy) in enumerate(shifts.tolist())])
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+@pytest.mark.parametrize("shape,pad", [((20, 9, 64, 64), 3), ((7, 3, 5, 11), 4), ((3, 2, 4, 4), 6)])
+def test_shift_crop_equals_replicate_pad_and_crop(dtype, shape, pad):
+    """Every shift in [0, 2 pad] on both axes (images smaller than the pad included): the pixels equal replicate
+    padding then cropping, bit for bit, in the input's dtype."""
+    torch.manual_seed(0)
+    x = torch.randint(0, 256, shape, dtype=torch.uint8).to(dtype)
+    n = shape[0]
+    grid = torch.cartesian_prod(torch.arange(2 * pad + 1), torch.arange(2 * pad + 1))  # all (sx, sy)
+    shifts = grid[torch.arange(n) % len(grid)] if n < len(grid) else grid.repeat(n // len(grid) + 1, 1)[:n]
+    for s in (shifts, grid[torch.randperm(len(grid))[:1]].expand(n, 2)):
+        out = kernels.shift_crop(x, s, pad)
+        assert out.dtype == dtype and out.shape == x.shape and out.is_contiguous()
+        assert torch.equal(out.float(), torch_shift(x, s, pad))
+    with pytest.raises(RuntimeError, match="shifts must lie"):
+        kernels.shift_crop(x, torch.full((n, 2), 2 * pad + 1), pad)
+
+
+def test_shift_aug_fused_equals_torch_for_the_same_draws():
+    """ShiftAug on the fused path draws the same shifts and gives the same pixels (uint8, converted later by
+    PixelPreprocess) as the torch path; the whole pixel encoder then gives the same latents."""
+    from tdmpc2.nn import ShiftAug, conv_encoder
+
+    x = torch.randint(0, 256, (6, 9, 64, 64), dtype=torch.uint8)
+    plain, fused = ShiftAug(), ShiftAug()
+    fused.fused = True
+    torch.manual_seed(4)
+    a = plain(x)
+    torch.manual_seed(4)
+    b = fused(x)
+    assert b.dtype == torch.uint8 and torch.equal(a, b.float())
+    enc = conv_encoder((9, 64, 64), 8, 8)
+    torch.manual_seed(5)
+    za = enc(x)
+    enc[0].fused = True
+    torch.manual_seed(5)
+    zb = enc(x)
+    assert torch.equal(za, zb)
+
+
+@pytest.mark.slow  # torch.compile
+def test_shift_crop_compiles_without_graph_breaks():
+    """The shift op inside a compiled pixel encoder: no graph break, the same pixels as eager for given shifts."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    x = torch.randint(0, 256, (4, 9, 64, 64), dtype=torch.uint8)
+    shifts = torch.tensor([[0, 6], [3, 3], [6, 0], [1, 5]])
+    f = torch.compile(lambda v, s: kernels.shift_crop(v, s, 3).float().div(255.0).sub(0.5), fullgraph=True)
+    assert torch.equal(f(x, shifts), torch_shift(x, shifts, 3).div(255.0).sub(0.5))
+    assert not counters["graph_break"]
 
 
 def test_dropout_mask_is_the_documented_hash():

@@ -1,13 +1,13 @@
 """Hand-written CPU kernels (``fused_kernels=true``): LayerNorm + affine + Mish, and LayerNorm + affine + SimNorm,
-each in one pass per row, forward and backward.
+each in one pass per row, forward and backward; and the pixel encoder's random shift as row copies.
 
-The C++ source (``csrc/layernorm.cpp``) is compiled on first use with the system C++ compiler (``$CXX`` or ``g++``)
-against the installed torch, for this CPU's vector instructions, and cached under ``$TDMPC2_CACHE`` (default
-``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as ``torch.ops.tdmpc2.ln_mish`` and
-``torch.ops.tdmpc2.ln_simnorm`` with fake (shape) implementations and autograd, so they work eagerly, under
-``torch.compile`` and under autocast. Where no compiler is available the build fails with a logged warning and
-the model falls back to the plain torch code (``available()`` is false); nothing else changes.
-"""
+The C++ sources (``csrc/layernorm.cpp``, ``csrc/pixels.cpp``) are compiled on first use with the system C++
+compiler (``$CXX`` or ``g++``) against the installed torch, for this CPU's vector instructions, and cached under
+``$TDMPC2_CACHE`` (default ``~/.cache/tdmpc2``), like inductor's own kernels. The ops are registered as
+``torch.ops.tdmpc2.ln_mish``, ``torch.ops.tdmpc2.ln_simnorm`` and ``torch.ops.tdmpc2.shift_crop`` with fake
+(shape) implementations (and autograd for the first two), so they work eagerly, under ``torch.compile`` and under
+autocast. Where no compiler is available the build fails with a logged warning and the model falls back to the
+plain torch code (``available()`` is false); nothing else changes."""
 
 from __future__ import annotations
 
@@ -26,7 +26,8 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).parent / "csrc" / "layernorm.cpp"
+# Compiled together into one library: the LayerNorm kernels and the pixel encoder's random shift.
+_SOURCES = [Path(__file__).parent / "csrc" / name for name in ("layernorm.cpp", "pixels.cpp")]
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
@@ -48,7 +49,7 @@ def _cpu_model() -> str:
 def _build() -> Path:
     """Compile the kernels (once per source, torch version and CPU) and return the shared library's path."""
     cap = torch.backends.cpu.get_cpu_capability()  # "AVX512", "AVX2", "DEFAULT", ...
-    src = _SOURCE.read_bytes()
+    src = b"|".join(p.read_bytes() for p in _SOURCES)
     extra = os.environ.get("TDMPC2_CXXFLAGS", "").split()  # e.g. -mno-avx512f: the AVX2 path
     key = hashlib.sha256(b"|".join([src, torch.__version__.encode(), cap.encode(), _cpu_model().encode(),
                                     " ".join(extra).encode()]))
@@ -72,14 +73,15 @@ def _build() -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=out_dir, suffix=".so", delete=False) as tmp:
         tmp_path = Path(tmp.name)
-    cmd = [cxx, *flags, *includes, str(_SOURCE), "-o", str(tmp_path), *libs]
+    cmd = [cxx, *flags, *includes, *(str(p) for p in _SOURCES), "-o", str(tmp_path), *libs]
     # Visible without logging set up (the build takes 10-30 s, once per machine and torch version).
     print(f"tdmpc2: building the fused CPU kernels once for this machine into {out_dir} ...", file=sys.stderr)
     log.info("%s", " ".join(cmd))
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tmp_path.unlink(missing_ok=True)
-        raise RuntimeError(f"compiling {_SOURCE.name} failed:\n{proc.stderr[-2000:]}")
+        names = ", ".join(p.name for p in _SOURCES)
+        raise RuntimeError(f"compiling {names} failed:\n{proc.stderr[-2000:]}")
     os.replace(tmp_path, lib)  # atomic: concurrent runs never load a half-written library
     return lib
 
@@ -126,6 +128,10 @@ def _register_python_parts() -> None:
         return gx, (gxb if x_bias is not None else None), gw, gb, None
 
     torch.library.register_autograd("tdmpc2::ln_simnorm", backward_simnorm, setup_context=setup_context_simnorm)
+
+    @torch.library.register_fake("tdmpc2::shift_crop")
+    def _shift_crop_fake(x, shifts, pad):
+        return x.new_empty(x.shape)
 
 
 def available() -> bool:
@@ -193,3 +199,16 @@ def ln_simnorm(
     if x.stride(-1) != 1:
         x = x.contiguous()
     return torch.ops.tdmpc2.ln_simnorm(x, x_bias, weight, bias, group)
+
+
+def shift_crop(x: torch.Tensor, shifts: torch.Tensor, pad: int) -> torch.Tensor:
+    """Shift each image by whole pixels with replicate padding: the crop at (sy, sx) of x padded by ``pad``.
+
+    Args:
+        x: (N, C, H, W) uint8 or float32 images (no autograd: observations).
+        shifts: (N, 2) int64, per image (sx, sy) in [0, 2 * pad].
+    Returns:
+        (N, C, H, W) contiguous, x's dtype: ``out[n, c, i, j] = x[n, c, clamp(i + sy - pad), clamp(j + sx - pad)]``,
+        equal bit for bit to ``F.pad(x, (pad,) * 4, mode="replicate")`` cropped at (sy, sx).
+    """
+    return torch.ops.tdmpc2.shift_crop(x, shifts, pad)

@@ -236,17 +236,26 @@ class ShiftAug(nn.Module):
 
     Implemented as an integer-offset crop of the padded image, which equals the bilinear grid-sample formulation
     at integer shifts. Like the reference it is applied on every call, acting included (spec §8.16).
+
+    ``fused`` (set by ``WorldModel.set_fused_kernels``): on CPU the crop is the C++ row copy
+    ``tdmpc2.kernels.shift_crop`` on the uint8 images (the same shifts from the same draws, the same pixels bit for
+    bit; the output stays uint8 and PixelPreprocess converts it), instead of a pad and two gathers, which inductor
+    turns into slow indirect loads.
     """
 
     def __init__(self, pad: int = 3) -> None:
         super().__init__()
         self.pad = pad
+        self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) images -> (N, C, H, W) shifted images (float32; uint8 on the fused path)."""
         n, c, h, w = x.shape
-        x = F.pad(x.float(), (self.pad,) * 4, mode="replicate")
         sx = torch.randint(0, 2 * self.pad + 1, (n,), device=x.device)
         sy = torch.randint(0, 2 * self.pad + 1, (n,), device=x.device)
+        if use_fused_kernel(x, self.fused) and x.dtype in (torch.uint8, torch.float32) and not x.requires_grad:
+            return kernels.shift_crop(x, torch.stack([sx, sy], dim=1), self.pad)
+        x = F.pad(x.float(), (self.pad,) * 4, mode="replicate")
         rows = (torch.arange(h, device=x.device).unsqueeze(0) + sy.unsqueeze(1)).view(n, 1, h, 1)
         cols = (torch.arange(w, device=x.device).unsqueeze(0) + sx.unsqueeze(1)).view(n, 1, 1, w)
         x = x.gather(2, rows.expand(n, c, h, x.shape[3]))

@@ -21,6 +21,7 @@ from .nn import (
     Ensemble,
     EnsembleLinear,
     NormedLinear,
+    ShiftAug,
     SimNorm,
     conv_encoder,
     count_parameters,
@@ -132,12 +133,12 @@ class WorldModel(nn.Module):
         return sizes
 
     def set_fused_kernels(self, enabled: bool) -> None:
-        """Compute every LayerNorm + Mish (all hidden layers) and LayerNorm + SimNorm (encoder and dynamics outputs)
-        with the fused CPU kernels (tdmpc2.kernels)."""
+        """Compute every LayerNorm + Mish (all hidden layers) and LayerNorm + SimNorm (encoder and dynamics outputs),
+        and the pixel encoder's random shift, with the fused CPU kernels (tdmpc2.kernels)."""
         if enabled and not kernels.available():
             raise RuntimeError("the fused C++ kernels could not be built (see the warning above)")
         for m in self.modules():
-            if isinstance(m, NormedLinear | EnsembleLinear):
+            if isinstance(m, NormedLinear | EnsembleLinear | ShiftAug):
                 m.fused = enabled
 
     @torch.no_grad()
