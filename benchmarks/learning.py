@@ -671,7 +671,8 @@ whose predicted return beats the prior's but that keep the arm hovering, an erro
 optimization finds (the planner follows the reference implementation step by step; bf16 is ruled out above, and
 neither the prior's proposals nor a more pessimistic Q change it). The paper's 6 iterations stay the default;
 `iterations=1` here is a diagnosis, not a fix. The 1M model has 2 Q-functions and a smaller dynamics model than the
-5M model of the published curves; seed 2 is running, and the 5M model on this task is the next comparison.
+5M model of the published curves. Seed 2 of the same 1M model reached 954.2 at 100k frames, so the task passes
+by the two-seed rule (mean 814 against the pass line 774); the 5M run on this task stays a diagnostic, after the ten.
 
 ```bash
 python benchmarks/diagnose.py benchmarks/results/parity/reacher-easy/1/1 --planning 339331735 --every 50
