@@ -280,6 +280,7 @@ def test_sigterm_to_the_job_stops_every_rank_at_one_safe_point_and_resumes(tmp_p
         proc.kill()
     assert "stopped (SIGTERM) at agent step" in out and "rerun the same command with resume=true" in out, out
     assert "rank 1" not in out, out  # rank 0 speaks for the job
+    assert "done:" not in out and "the same command continues it" in out, out  # the last line says it stopped
     main = ckpt_io.load_file(tmp_path / "models" / "checkpoint.pt")
     rank1 = ckpt_io.load_file(tmp_path / "rank1" / "models" / "checkpoint.pt")
     t0, t1 = main["trainer"], rank1["trainer"]

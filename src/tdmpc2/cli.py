@@ -227,10 +227,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = train(cfg)
             from .distributed import launched_rank
 
-            if cfg.multitask:  # offline: steps are updates
-                done = f"done: {result.num_updates:,} updates; run dir {result.run_dir}"
-            else:
-                done = f"done: {result.step:,} agent steps, {result.num_updates:,} updates; run dir {result.run_dir}"
+            # offline multitask: steps are updates
+            reached = (f"{result.num_updates:,} updates" if cfg.multitask
+                       else f"{result.step:,} agent steps, {result.num_updates:,} updates")
+            # An interrupted run says so here too, not "done": the last line is what a user reads.
+            done = (f"stopped at {reached}; run dir {result.run_dir}; the same command continues it"
+                    if result.interrupted else f"done: {reached}; run dir {result.run_dir}")
             if launched_rank() == 0:  # under torchrun rank 0 reports for the job
                 print(done)
             # A stop at a safe point (Ctrl-C, SIGTERM) is a normal end: the checkpoint is written; 130 only when a
