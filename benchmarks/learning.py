@@ -635,9 +635,9 @@ scores 951.5 (754 to 995) acting with its policy prior alone, and 670.5 with pla
 episodes at 0), as on the default bfloat16 path in the run (674):
 
 ```bash
-tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \\
     seed=339331735 mpc=false dtype=float32 compile=false  # policy prior alone: 951.5
-tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \\
     seed=339331735 dtype=float32 compile=true             # planning, float32: 670.5
 ```
 
@@ -676,7 +676,7 @@ by the two-seed rule (mean 814 against the pass line 774); the 5M run on this ta
 
 ```bash
 python benchmarks/diagnose.py benchmarks/results/parity/reacher-easy/1/1 --planning 339331735 --every 50
-tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \\
     seed=339331735 iterations=1   # 1 MPPI iteration: 933.5 (840 to 979)
 ```
 
