@@ -1,4 +1,4 @@
-"""Learning benchmark: train on tasks for a budget of environment frames, then compare with the published curves.
+r"""Learning benchmark: train on tasks for a budget of environment frames, then compare with the published curves.
 
 Usage::
 

@@ -1,4 +1,4 @@
-"""Multitask from your own runs: a dataset made of single-task runs, one multitask model trained offline on it, its
+r"""Multitask from your own runs: a dataset made of single-task runs, one multitask model trained offline on it, its
 per-task scores beside the single-task agents', and finetuning on a held-back task against learning it from scratch.
 
     python benchmarks/multitask_own.py --work benchmarks/results/multitask-own \
