@@ -29,3 +29,25 @@ def test_bench_times_multitask_models():
     r = bench_agent(["task=mt30", *tiny_overrides(batch_size=8)], repeats=1, loop_steps=1000)
     assert r["plan_ms"] > 0 and r["update_ms"] > 0 and r["update_gflop"] > 0
     assert "offline" in r["loop_note"]
+
+
+def test_bench_profiles_plan_and_update_ops():
+    r = bench_agent(["task=cartpole-balance", *tiny_overrides()], repeats=1, profile=5)
+    for part in ("plan", "update"):
+        ops = r["profile"][part]
+        assert 0 < len(ops) <= 5
+        assert all(op["ms_per_call"] > 0 and 0 < op["share"] <= 1 for op in ops)
+        assert [op["ms_per_call"] for op in ops] == sorted((op["ms_per_call"] for op in ops), reverse=True)
+    # The update multiplies matrices (forward and backward): a matrix product is among its costliest ops.
+    assert any(("mm" in op["op"]) or ("linear" in op["op"]) for op in r["profile"]["update"])
+    assert "profile" not in bench_agent(["task=cartpole-balance", *tiny_overrides()], repeats=1)
+
+
+def test_bench_rejects_a_bad_value_of_its_own_keys():
+    from tdmpc2.bench import main
+    from tdmpc2.config import ConfigError
+
+    with pytest.raises(ConfigError, match="profile='x'"):
+        main(["task=cartpole-balance", "profile=x"])
+    with pytest.raises(ConfigError, match="repeats='0'"):
+        main(["task=cartpole-balance", "repeats=0"])

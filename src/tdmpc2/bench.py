@@ -13,11 +13,12 @@ import resource
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from .agent import TDMPC2
-from .config import Config, parse_overrides
+from .config import Config, ConfigError, parse_overrides
 from .envs import make_env
 from .usage import BENCH_KEYS  # the extra keys' defaults, as `tdmpc2 bench --help` shows them
 
@@ -56,12 +57,40 @@ def matmul_peak_gflops(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> f
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict:
+def profile_ops(fn, calls: int = 3, top: int = 10) -> list[dict]:
+    """The ``top`` ops with the most own (self) CPU time over ``calls`` calls of ``fn``, from torch.profiler:
+    ``[{"op", "ms_per_call", "share", "calls_per_call"}]``, ``share`` of the profiled own time of all ops."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            fn()
+    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    return [{"op": e.key, "ms_per_call": e.self_cpu_time_total / 1e3 / calls,
+             "share": e.self_cpu_time_total / total, "calls_per_call": e.count / calls} for e in events[:top]]
+
+
+def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0, profile: int = 0) -> dict:
     """Time plan() and update() of an agent configured by ``args`` (key=value) on synthetic inputs of the
-    task's shapes; optionally run ``loop_steps`` agent steps of the real training loop after seeding.
+    task's shapes; optionally run ``loop_steps`` agent steps of the real training loop after seeding, and with
+    ``profile`` > 0 report the ``profile`` ops with the most own time in planning and in updates.
 
     With ``num_envs=N`` a planning call plans for N observations at once; the estimate of agent steps/s is then
     N / (plan + N * update), since every agent step of every env is followed by one update."""
+    if profile:
+        # Compiled code shows as whole graphs unless inductor wraps each of its kernels in a profiler record: a
+        # code-generation setting, so it holds while the agent compiles (it adds a little to every kernel call),
+        # and only then (the process may compile other things afterwards).
+        import torch._inductor.config as inductor_config
+
+        with inductor_config.patch({"cpp.enable_kernel_profile": True}):
+            return _bench_agent(args, repeats, loop_steps, profile)
+    return _bench_agent(args, repeats, loop_steps, profile)
+
+
+def _bench_agent(args: list[str], repeats: int, loop_steps: int, profile: int) -> dict:
     cfg = parse_overrides(args)
     env, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
@@ -87,8 +116,10 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
     upd = lambda: agent.update(batch)["total_loss"].item()
     plan_ms = _median_ms(act, repeats)
     update_ms = _median_ms(upd, repeats)
+    # Profiled before the FLOP count: under FlopCounterMode the compiled functions run again in another variant.
+    ops = {"plan": profile_ops(act, top=profile), "update": profile_ops(upd, top=profile)} if profile else None
     plan_flops, update_flops = _flops(act), _flops(upd)
-    result = {
+    result: dict[str, Any] = {
         "args": " ".join(args),
         "compile": agent.cfg.compile,  # as resolved (compile/dtype "auto" depend on the device)
         "dtype": agent.cfg.dtype,
@@ -102,6 +133,8 @@ def bench_agent(args: list[str], repeats: int = 10, loop_steps: int = 0) -> dict
         "num_envs": n,
         "est_agent_steps_per_s": n * 1e3 / (plan_ms + n * update_ms),
     }
+    if ops is not None:
+        result["profile"] = ops
     if loop_steps and spec.multitask and cfg.multitask:
         result["loop_note"] = "task sets train offline: no online loop to time"
         loop_steps = 0
@@ -156,13 +189,14 @@ def machine() -> dict:
 
 def main(args: list[str]) -> int:
     """``tdmpc2 bench [repeats=N] [loop_steps=N] key=value ...``: prints one JSON line of results."""
-    repeats, loop_steps = _int_default("repeats"), _int_default("loop_steps")
+    own = {key: _int_default(key) for key in BENCH_KEYS}
     rest: list[str] = []
     for a in args:
-        if a.startswith("repeats="):
-            repeats = int(a.split("=", 1)[1])
-        elif a.startswith("loop_steps="):
-            loop_steps = int(a.split("=", 1)[1])
+        key, _, value = a.partition("=")
+        if key in own:
+            if not value.isdigit() or (key == "repeats" and int(value) < 1):
+                raise ConfigError(f"{key}={value!r}: expected {BENCH_KEYS[key].allowed}")
+            own[key] = int(value)
         else:
             rest.append(a)
     if not any(a.startswith("task=") for a in rest):
@@ -172,7 +206,7 @@ def main(args: list[str]) -> int:
         "matmul_peak_gflops": {
             "float32": matmul_peak_gflops(torch.float32), "bfloat16": matmul_peak_gflops(torch.bfloat16)
         },
-        **bench_agent(rest, repeats=repeats, loop_steps=loop_steps),
+        **bench_agent(rest, repeats=own["repeats"], loop_steps=own["loop_steps"], profile=own["profile"]),
     }
     print(json.dumps(out, indent=1))
     return 0

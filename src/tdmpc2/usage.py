@@ -44,6 +44,8 @@ BENCH_KEYS: dict[str, ExtraKey] = {
     "repeats": ExtraKey(10, "integer >= 1", "timed calls per measurement (the median is reported)"),
     "loop_steps": ExtraKey(0, "integer >= 0", "also time this many agent steps of the real training loop after "
                                               "one seed episode (0: no loop; give at least two episodes)"),
+    "profile": ExtraKey(0, "integer >= 0", "also profile 3 planning calls and 3 updates (torch.profiler) and report "
+                                           "the N ops with the most own time, per call (0: no profile)"),
 }
 
 # Keys of `tdmpc2 embeddings` (it takes no configuration keys; embeddings.main parses these with these defaults).
