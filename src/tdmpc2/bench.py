@@ -188,7 +188,7 @@ def machine() -> dict:
 
 
 def main(args: list[str]) -> int:
-    """``tdmpc2 bench [repeats=N] [loop_steps=N] key=value ...``: prints one JSON line of results."""
+    """``tdmpc2 bench [repeats=N] [loop_steps=N] [profile=N] key=value ...``: prints the results as JSON."""
     own = {key: _int_default(key) for key in BENCH_KEYS}
     rest: list[str] = []
     for a in args:
