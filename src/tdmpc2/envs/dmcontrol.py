@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
-from .spec import EnvSpec, space_shape
+from .spec import EnvSpec
 from .wrappers import ActionRepeat
 
 if TYPE_CHECKING:
@@ -156,14 +156,7 @@ def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     if cfg.obs == "rgb":
         env = PixelObs(env)
     env = TimeLimit(env, max_episode_steps=EPISODE_LENGTH)
-    spec = EnvSpec(
-        task=task,
-        domain="dmcontrol",
-        obs_shape=space_shape(env.observation_space),
-        action_dim=space_shape(env.action_space)[0],
-        episode_length=EPISODE_LENGTH,
-        action_repeat=ACTION_REPEAT,
-        can_terminate=False,
-        has_success=False,
+    return env, EnvSpec.of(
+        env, task, "dmcontrol", EPISODE_LENGTH,
+        action_repeat=ACTION_REPEAT, can_terminate=False, has_success=False,
     )
-    return env, spec

@@ -11,7 +11,8 @@ Hyperparameters are left alone. The reference's Gymnasium MuJoCo tasks (spec §4
 ``discount_max=0.99 rho=0.7`` on the command line to reproduce that setup.
 
 This module also holds small helpers shared by the Meta-World, MyoSuite and ManiSkill adapters
-(:class:`SeedOnFirstReset`, :func:`mujoco_renderer`, :func:`require_state_obs`); it imports only gymnasium.
+(:class:`SeedOnFirstReset`, :func:`mujoco_renderer`, :class:`MujocoRenderWrapper`, :func:`require_state_obs`);
+it imports only gymnasium.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, TimeLimit
 
-from .spec import EnvSpec, space_shape
+from .spec import EnvSpec
 from .wrappers import Float32Obs, NormalizeActions, SuccessInfo
 
 if TYPE_CHECKING:
@@ -100,6 +101,33 @@ def mujoco_renderer(model, size: int):
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
     return renderer
+
+
+class MujocoRenderWrapper(gym.Wrapper):
+    """A wrapper that renders its simulator's frames with one cached :func:`mujoco_renderer`, made again when
+    the frame size changes and closed with the env (a renderer holds a GL context, which must not leak)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._renderer: Any = None  # a mujoco.Renderer, made at the first frame
+
+    def _frame(self, model: Any, data: Any, size: int, camera: str | int) -> np.ndarray:
+        """The frame (size x size x 3, uint8) of ``camera`` in the scene of ``model`` and ``data``; a view into
+        the renderer's buffer, which the next frame overwrites: copy it if it is kept."""
+        if self._renderer is None or (self._renderer.height, self._renderer.width) != (size, size):
+            self._close_renderer()
+            self._renderer = mujoco_renderer(model, size)
+        self._renderer.update_scene(data, camera=camera)
+        return self._renderer.render()
+
+    def _close_renderer(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def close(self) -> None:
+        self._close_renderer()
+        super().close()
 
 
 # --- building the env ---------------------------------------------------------------------------------------
@@ -239,14 +267,7 @@ def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     if own is None or episode_length < own:
         env = TimeLimit(env, max_episode_steps=episode_length)
     env = SeedOnFirstReset(env, cfg.seed)
-    spec = EnvSpec(
-        task=task,
-        domain=domain,
-        obs_shape=space_shape(env.observation_space),
-        action_dim=space_shape(env.action_space)[0],
-        episode_length=episode_length,
-        action_repeat=1,
-        can_terminate=True,
-        has_success=False,
+    return env, EnvSpec.of(
+        env, task, domain, episode_length,
+        action_repeat=1, can_terminate=True, has_success=False,
     )
-    return env, spec

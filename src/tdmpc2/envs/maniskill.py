@@ -49,7 +49,7 @@ import gymnasium as gym
 import numpy as np
 
 from .gymnasium import SeedOnFirstReset, require_state_obs
-from .spec import EnvSpec, space_shape
+from .spec import EnvSpec
 from .wrappers import ActionRepeat, NormalizeActions, SuccessInfo
 
 if TYPE_CHECKING:
@@ -306,14 +306,7 @@ def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     env = SuccessInfo(env)
     env = gym.wrappers.TimeLimit(env, max_episode_steps=EPISODE_LENGTH)
     env = SeedOnFirstReset(env, cfg.seed)
-    spec = EnvSpec(
-        task=task,
-        domain="maniskill",
-        obs_shape=space_shape(env.observation_space),
-        action_dim=space_shape(env.action_space)[0],
-        episode_length=EPISODE_LENGTH,
-        action_repeat=ACTION_REPEAT,
-        can_terminate=base.has_fail,
-        has_success=True,
+    return env, EnvSpec.of(
+        env, task, "maniskill", EPISODE_LENGTH,
+        action_repeat=ACTION_REPEAT, can_terminate=base.has_fail, has_success=True,
     )
-    return env, spec

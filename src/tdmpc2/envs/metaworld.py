@@ -23,7 +23,7 @@ from gymnasium.wrappers import TimeLimit
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 from metaworld.sawyer_xyz_env import SawyerMocapBase
 
-from .gymnasium import mujoco_renderer, require_state_obs
+from .gymnasium import MujocoRenderWrapper, require_state_obs
 from .spec import EnvSpec, space_shape
 from .wrappers import ActionRepeat, Float32Obs, NormalizeActions, SuccessInfo
 
@@ -71,7 +71,7 @@ def env_name(task: str) -> str:
     return f"{task.removeprefix('mw-')}-v3-goal-observable"
 
 
-class MetaWorldEnv(gym.Wrapper):
+class MetaWorldEnv(MujocoRenderWrapper):
     """One goal-observable Meta-World v3 task with the reference's reset and seeding (one simulator step per
     ``step``; action repeat and time limit are added by :func:`make`).
 
@@ -98,7 +98,6 @@ class MetaWorldEnv(gym.Wrapper):
         self.render_size = render_size
         model = env.model
         model.cam_pos[model.camera(RENDER_CAMERA).id] = RENDER_CAMERA_POS
-        self._renderer: mujoco.Renderer | None = None
         self._zero_action = np.zeros(space_shape(env.action_space), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -120,21 +119,8 @@ class MetaWorldEnv(gym.Wrapper):
         metaworld's own renderer). The camera is mounted upside down, so the frame is flipped vertically,
         which is also what the reference's mujoco-py renderer returned.
         """
-        size = size or self.render_size
-        if self._renderer is None or (self._renderer.height, self._renderer.width) != (size, size):
-            self._close_renderer()
-            self._renderer = mujoco_renderer(self._mw.model, size)
-        self._renderer.update_scene(self._mw.data, camera=RENDER_CAMERA)
-        return np.ascontiguousarray(self._renderer.render()[::-1])
-
-    def _close_renderer(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def close(self) -> None:
-        self._close_renderer()
-        super().close()
+        frame = self._frame(self._mw.model, self._mw.data, size or self.render_size, RENDER_CAMERA)
+        return np.ascontiguousarray(frame[::-1])
 
 
 def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
@@ -147,14 +133,7 @@ def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     env = SuccessInfo(env)
     env = Float32Obs(env)
     env = TimeLimit(env, max_episode_steps=EPISODE_LENGTH)
-    spec = EnvSpec(
-        task=task,
-        domain="metaworld",
-        obs_shape=space_shape(env.observation_space),
-        action_dim=space_shape(env.action_space)[0],
-        episode_length=EPISODE_LENGTH,
-        action_repeat=ACTION_REPEAT,
-        can_terminate=False,
-        has_success=True,
+    return env, EnvSpec.of(
+        env, task, "metaworld", EPISODE_LENGTH,
+        action_repeat=ACTION_REPEAT, can_terminate=False, has_success=True,
     )
-    return env, spec

@@ -26,8 +26,8 @@ import myosuite  # noqa: F401  (registers the myo* Gymnasium ids)
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
-from .gymnasium import SeedOnFirstReset, mujoco_renderer, require_state_obs
-from .spec import EnvSpec, space_shape
+from .gymnasium import MujocoRenderWrapper, SeedOnFirstReset, require_state_obs
+from .spec import EnvSpec
 from .wrappers import Float32Obs, NormalizeActions, SuccessInfo
 
 if TYPE_CHECKING:
@@ -75,7 +75,7 @@ def _quiet_model_build() -> Iterator[None]:
         mujoco.set_mju_user_warning(previous)
 
 
-class MyoSuiteEnv(gym.Wrapper):
+class MyoSuiteEnv(MujocoRenderWrapper):
     """A MyoSuite env whose own episode ends are ignored, with rendering from the hand_side_inter camera.
 
     The reference never ends a MyoSuite episode early: neither on MyoSuite's task-specific termination (e.g.
@@ -86,7 +86,6 @@ class MyoSuiteEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, render_size: int = RENDER_SIZE) -> None:
         super().__init__(env)
         self.render_size = render_size
-        self._renderer: mujoco.Renderer | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -99,22 +98,8 @@ class MyoSuiteEnv(gym.Wrapper):
     # gymnasium annotates render() as returning an unbound TypeVar, which no concrete override can match.
     def render(self, size: int | None = None) -> np.ndarray:  # type: ignore[override]
         """RGB frame (size x size x 3, uint8), without shadows and reflections (faster on CPU renderers)."""
-        size = size or self.render_size
         sim: Any = self.env.unwrapped  # MyoSuite's MuJoCo env (untyped): model and data
-        if self._renderer is None or (self._renderer.height, self._renderer.width) != (size, size):
-            self._close_renderer()
-            self._renderer = mujoco_renderer(sim.model, size)
-        self._renderer.update_scene(sim.data, camera=RENDER_CAMERA)
-        return self._renderer.render().copy()
-
-    def _close_renderer(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def close(self) -> None:
-        self._close_renderer()
-        super().close()
+        return self._frame(sim.model, sim.data, size or self.render_size, RENDER_CAMERA).copy()
 
 
 def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
@@ -134,14 +119,7 @@ def make(task: str, cfg: Config) -> tuple[gym.Env, EnvSpec]:
     env = Float32Obs(env)
     env = TimeLimit(env, max_episode_steps=EPISODE_LENGTH)
     env = SeedOnFirstReset(env, cfg.seed)
-    spec = EnvSpec(
-        task=task,
-        domain="myosuite",
-        obs_shape=space_shape(env.observation_space),
-        action_dim=space_shape(env.action_space)[0],
-        episode_length=EPISODE_LENGTH,
-        action_repeat=1,
-        can_terminate=False,
-        has_success=True,
+    return env, EnvSpec.of(
+        env, task, "myosuite", EPISODE_LENGTH,
+        action_repeat=1, can_terminate=False, has_success=True,
     )
-    return env, spec

@@ -42,6 +42,14 @@ class EnvSpec:
         """Whether the agent is conditioned on a task id (a task set, or finetuning a multitask model)."""
         return len(self.tasks) > 0
 
+    @classmethod
+    def of(cls, env: gym.Env, task: str, domain: str, episode_length: int, **facts: Any) -> EnvSpec:
+        """The spec of a single-task ``env`` as built (all wrappers applied): its observation shape and action
+        dimension are read from its spaces, so they cannot drift from what the agent will be given; ``facts``
+        are the other fields (``action_repeat``, ``can_terminate``, ``has_success``)."""
+        return cls(task=task, domain=domain, obs_shape=space_shape(env.observation_space),
+                   action_dim=space_shape(env.action_space)[0], episode_length=episode_length, **facts)
+
 
 def space_shape(space: gym.Space[Any]) -> tuple[int, ...]:
     """The shape of an observation or action space (a Box: (D,), (C, H, W) or (A,)); an error for spaces without
