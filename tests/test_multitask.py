@@ -318,6 +318,44 @@ def test_offline_training_stops_at_a_safe_point_and_resumes(dataset, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_stopped_offline_evaluation_continues_after_its_finished_rounds(dataset, tmp_path):
+    """Two tasks side by side, 2 episodes each: SIGTERM 5 steps into the second round of the final evaluation
+    (at update 10). The round in progress is dropped, the first is kept in the checkpoint with the random states
+    after it; the resumed run plays only the round left, and its evaluation equals an uninterrupted run's."""
+    import os
+    import signal
+
+    from tdmpc2 import checkpoint as ckpt_io
+
+    args = dict(steps=10, eval_episodes=2, eval_tasks="cartpole-balance,pendulum-swingup")
+    first = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path / "part", **args)))
+    act, calls = first.agent.act, [0]
+
+    def signalling(*a, **kw):
+        calls[0] += 1
+        if calls[0] == 2 * 500 + 500 + 5:  # the evaluation at 0 (two rounds of 500 steps), then at 10
+            os.kill(os.getpid(), signal.SIGTERM)
+        return act(*a, **kw)
+
+    first.agent.act = signalling
+    assert first.train().interrupted
+    t = ckpt_io.load_file(tmp_path / "part" / "models" / "checkpoint.pt")["trainer"]
+    assert t["step"] == 10 and [e["iteration"] for e in t["evals"]] == [0]
+    assert t["eval_progress"]["iteration"] == 10
+    assert {n: len(v) for n, v in t["eval_progress"]["tasks"].items()} == {"cartpole-balance": 1,
+                                                                           "pendulum-swingup": 1}
+    second = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path / "part", resume="true", **args)))
+    act, calls[0] = second.agent.act, 0
+    second.agent.act = signalling
+    assert not second.train().interrupted
+    assert calls[0] == 500  # the second round only
+    whole = OfflineTrainer(parse_overrides(_offline_args(dataset, tmp_path / "whole", **args)))
+    whole.train()
+    assert (tmp_path / "part" / "eval.csv").read_text().splitlines()[1:][1].split(",")[:-1] == \
+        (tmp_path / "whole" / "eval.csv").read_text().splitlines()[1:][1].split(",")[:-1]  # all but elapsed_time
+
+
+@pytest.mark.slow
 def test_each_offline_evaluation_starts_from_new_initial_states(dataset, tmp_path, monkeypatch):
     """As in the reference (whose env RNG runs on), each evaluation of a run sees other initial states; a resumed run
     sees the same ones as an uninterrupted one (the seed comes from the run's seed and the iteration)."""

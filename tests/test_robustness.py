@@ -225,6 +225,44 @@ def test_stop_during_evaluation_redoes_it_on_resume(tmp_path):
     assert ev_a == ev_b
 
 
+def test_stop_during_evaluation_keeps_its_finished_episodes(tmp_path):
+    """eval_episodes=3, SIGINT 5 steps into the second episode of the evaluation at the boundary at 120: the
+    checkpoint keeps the first episode (eval_progress) and the random states after it; the resumed run plays only
+    the two episodes left (then the final evaluation's three) and ends exactly as an uninterrupted run."""
+    trainer = trainer_for(tmp_path / "part", "eval_episodes=3")
+    calls, armed = [0], [True]
+    step = trainer.eval_env.step
+
+    def eval_step(action):
+        calls[0] += 1
+        if armed[0] and calls[0] == 3 * 40 + 40 + 5:
+            armed[0] = False
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(action)
+
+    trainer.eval_env.step = eval_step
+    assert trainer.train().interrupted
+    ckpt = ckpt_io.load_file(tmp_path / "part" / "models" / "checkpoint.pt")
+    assert_consistent(ckpt)
+    t = ckpt["trainer"]
+    assert t["step"] == 120 and [e["agent_step"] for e in t["evals"]] == [0]
+    assert t["eval_progress"]["agent_step"] == 120 and len(t["eval_progress"]["episodes"]) == 1
+    rest = trainer_for(tmp_path / "part", "eval_episodes=3", "resume=true")
+    calls[0] = 0
+    step = rest.eval_env.step
+    rest.eval_env.step = eval_step
+    assert rest.train().num_updates == 200
+    assert calls[0] == 2 * 40 + 3 * 40  # the two episodes left at 120, then the final evaluation
+    assert ckpt_io.load_file(tmp_path / "part" / "models" / "checkpoint.pt")["trainer"]["eval_progress"] is None
+    whole = trainer_for(tmp_path / "whole", "eval_episodes=3")
+    whole.train()
+    for k, v in whole.agent.model.state_dict().items():
+        assert torch.equal(v, rest.agent.model.state_dict()[k]), k
+    ev_a = [(int(r["agent_step"]), r["episode_reward"]) for r in rows(tmp_path / "whole" / "eval.csv")]
+    ev_b = [(int(r["agent_step"]), r["episode_reward"]) for r in rows(tmp_path / "part" / "eval.csv")]
+    assert ev_a == ev_b and [s for s, _ in ev_b] == [0, 120, 200]
+
+
 def test_an_evaluation_row_of_a_lost_process_is_not_kept_twice(tmp_path):
     """A stop at agent step 120 checkpoints before the evaluation due there; a process that resumed, evaluated at
     120 and was killed before its next checkpoint left that row in eval.csv. The next resume drops it (the

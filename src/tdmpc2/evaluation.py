@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 def evaluate(
     agent: TDMPC2, env: gym.Env, episodes: int, seed: int | None = None, video: list | None = None,
     task: int | None = None,
-    stop: StopRequest | None = None, on_episode=None, abandon: bool = False,
+    stop: StopRequest | None = None, on_episode=None, abandon: bool = False, finished: Sequence[dict] = (),
 ) -> dict:
     """Run ``episodes`` evaluation episodes without exploration noise; returns mean reward/success/length,
     ``episode_reward_min`` / ``episode_reward_max`` (the spread over the episodes: whether a low mean is one fallen
@@ -36,11 +36,18 @@ def evaluate(
     whole evaluation on resume: an evaluation episode is 500-1000 planning calls, minutes on a slow CPU and longer
     than a scheduler's grace period after SIGTERM).
     ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
-    progress output."""
-    rewards, successes, lengths = [], [], []
+    progress output and for recording an evaluation in progress.
+    ``finished``: the results (as ``on_episode`` received them) of the first episodes of this evaluation, run
+    before a stop cut it short; the evaluation continues with episode ``len(finished)`` (its seed ``seed +
+    len(finished)``) and the summary covers them all. With the global RNG states as they were after the last of them,
+    the continued evaluation equals an uninterrupted one."""
+    finished = list(finished)[:episodes]
+    rewards = [float(d["episode_reward"]) for d in finished]
+    successes = [float(d["episode_success"]) for d in finished]
+    lengths = [float(d["episode_length"]) for d in finished]
     options = {"task": task} if task is not None else None
     task_t = torch.tensor([task]) if task is not None else None
-    for i in range(episodes):
+    for i in range(len(finished), episodes):
         if stop:
             break
         obs, info = env.reset(seed=None if seed is None else seed + i, options=options)
@@ -48,7 +55,7 @@ def evaluate(
         while not done:
             if abandon and stop:
                 break
-            if video is not None and i == 0:
+            if video is not None and i == 0:  # (a continued evaluation whose first episode ran before has none)
                 video.append(env.unwrapped.render())
             action = agent.act(to_tensor(obs).unsqueeze(0), t0=t == 0, eval_mode=True, task=task_t)[0]
             obs, reward, terminated, truncated, info = env.step(action.numpy())
@@ -98,6 +105,7 @@ def normalized_score(task: str, result: dict) -> float:
 def evaluate_tasks(
     agent: TDMPC2, env: MultitaskEnv, episodes: int, tasks: list[int] | None = None, seed: int | None = None,
     on_task=None, batched: bool = True, stop: StopRequest | None = None, video: list | None = None,
+    abandon: bool = False, finished: dict[str, Sequence[dict]] | None = None, on_episodes=None,
 ) -> dict:
     """Evaluate a multitask agent on the tasks ``tasks`` (ids; default all) of its set, ``episodes`` each.
 
@@ -112,15 +120,30 @@ def evaluate_tasks(
     further episode (round) starts; ``stopped`` says whether the evaluation was cut short (its results then cover
     fewer episodes or tasks).
     ``video``: if a list, the frames of the first episode of the first task of ``tasks`` are appended to it.
+    ``abandon``: a stop also drops the episodes in progress at their next agent step (else they finish).
+    ``finished``: per task name, the results of its first episodes, run before a stop cut the evaluation short
+    (as ``on_episodes`` received them); the evaluation continues after them, as :func:`evaluate` does.
+    ``on_episodes(results)``: called whenever episodes have finished, with ``{name: [episode result, ...]}`` of all
+    finished so far (``finished`` included), for recording an evaluation in progress; the global RNG states are then
+    those a continued evaluation must start from.
     """
     ids = list(range(len(env.tasks))) if tasks is None else list(tasks)
+    so_far: dict[str, list[dict]] = {env.tasks[i]: list((finished or {}).get(env.tasks[i], ()))[:episodes] for i in ids}
     results: dict[str, dict] = {}
+
+    def record(name: str, result: dict) -> None:
+        so_far[name].append(result)
+        if on_episodes is not None:
+            on_episodes({n: list(v) for n, v in so_far.items()})
+
     if not batched:
         for i in ids:
             if stop:
                 break
-            results[env.tasks[i]] = evaluate(agent, env, episodes, seed=seed, task=i, stop=stop,
-                                             video=video if i == ids[0] else None)
+            name = env.tasks[i]
+            results[name] = evaluate(agent, env, episodes, seed=seed, task=i, stop=stop, abandon=abandon,
+                                     finished=so_far[name], on_episode=lambda _i, r, name=name: record(name, r),
+                                     video=video if i == ids[0] else None)
             if on_task is not None:
                 on_task(env.tasks[i], results[env.tasks[i]])
     else:
@@ -130,7 +153,8 @@ def evaluate_tasks(
         for group in groups.values():
             if stop:
                 break
-            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed, stop,
+            per_task = _evaluate_side_by_side(agent, env, group, episodes, seed, stop, abandon=abandon,
+                                              finished={i: so_far[env.tasks[i]] for i in group}, record=record,
                                               video=video if ids[0] in group else None)
             for i in group:
                 results[env.tasks[i]] = per_task[i]
@@ -146,16 +170,25 @@ def evaluate_tasks(
 
 
 def _evaluate_side_by_side(agent: TDMPC2, env: MultitaskEnv, ids: list[int], episodes: int, seed: int | None,
-                           stop: StopRequest | None = None, video: list | None = None) -> dict[int, dict]:
+                           stop: StopRequest | None = None, video: list | None = None, abandon: bool = False,
+                           finished: dict[int, Sequence[dict]] | None = None, record=None) -> dict[int, dict]:
     """``episodes`` evaluation episodes of each task of ``ids`` (a MultitaskEnv's), all tasks stepped together with
     one planning call for the N = len(ids) states per step. Finished episodes keep their slot (their actions are
     ignored) so the batch shape, and with it any compiled graph, stays the same. ``video``: a list that receives
-    the frames of the first episode of ``ids[0]``."""
+    the frames of the first episode of ``ids[0]``. ``finished``: per task id, its episodes run before (the
+    rounds continue after the fewest of them); ``record(name, result)``: called for each episode of a finished
+    round; ``abandon``: a stop drops the round in progress at its next agent step."""
     n = len(ids)
     subs = [env.env(i) for i in ids]
     task = torch.tensor(ids)
-    stats: dict[int, dict[str, list[float]]] = {i: {"r": [], "s": [], "l": []} for i in ids}
-    for e in range(episodes):
+    before = finished or {}
+    start = min((len(before.get(i, ())) for i in ids), default=0)
+    stats: dict[int, dict[str, list[float]]] = {
+        i: {k: [float(d[key]) for d in list(before.get(i, ()))[:start]]
+            for k, key in (("r", "episode_reward"), ("s", "episode_success"), ("l", "episode_length"))}
+        for i in ids
+    }
+    for e in range(start, episodes):
         if stop:
             break
         obs = [env.pad(sub.reset(seed=None if seed is None else seed + e)[0]) for sub in subs]
@@ -163,6 +196,8 @@ def _evaluate_side_by_side(agent: TDMPC2, env: MultitaskEnv, ids: list[int], epi
         ret, length, success = [0.0] * n, [0] * n, [0.0] * n
         t = 0
         while not all(done):
+            if abandon and stop:
+                break
             if video is not None and e == 0 and not done[0]:
                 video.append(subs[0].unwrapped.render())
             batch = torch.from_numpy(np.stack(obs)).float()
@@ -177,10 +212,16 @@ def _evaluate_side_by_side(agent: TDMPC2, env: MultitaskEnv, ids: list[int], epi
                 success[j] = float(info.get("success", 0.0))
                 done[j] = bool(terminated or truncated)
             t += 1
+        if not all(done):
+            break  # stopped mid-round: partial returns are no evaluation result
         for j, i in enumerate(ids):
             stats[i]["r"].append(ret[j])
             stats[i]["s"].append(success[j])
             stats[i]["l"].append(length[j])
+        if record is not None:
+            for j, i in enumerate(ids):
+                record(env.tasks[i], {"episode_reward": ret[j], "episode_success": success[j],
+                                      "episode_length": length[j]})
     return {i: _summary(v["r"], v["s"], v["l"]) for i, v in stats.items()}
 
 

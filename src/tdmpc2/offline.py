@@ -229,6 +229,7 @@ class OfflineTrainer:
             self.buffer.rng = np.random.default_rng(distributed.rank_seed(cfg.seed, self.rank))
         self.step = 0
         self.evals: list[dict] = []
+        self.eval_progress: dict | None = None  # {"iteration", "tasks"}: an evaluation a stop cut short
         self.elapsed_before = 0.0
         resumed = cfg.resume and ckpt_io.checkpoint_exists(self.ckpt_path)
         self._t0 = time.time()
@@ -264,7 +265,9 @@ class OfflineTrainer:
     # -- checkpoints -----------------------------------------------------------------------------------------
     def _state(self, step: int) -> dict:
         return {"step": step, "num_updates": step, "episodes": 0, "evals": self.evals,
-                "elapsed": self.elapsed_before + time.time() - self._t0}
+                "elapsed": self.elapsed_before + time.time() - self._t0,
+                # the episodes of an evaluation that a stop cut short, which the resumed run continues after
+                "eval_progress": self.eval_progress}
 
     def _save(self, step: int, *also: str) -> None:
         """models/checkpoint.pt (for resume; the one before is kept as checkpoint.prev.pt), and the same checkpoint
@@ -293,6 +296,7 @@ class OfflineTrainer:
         self.agent.load_state_dict(ckpt["agent"])
         t = ckpt["trainer"]
         self.step, self.evals, self.elapsed_before = t["step"], list(t["evals"]), t["elapsed"]
+        self.eval_progress = t.get("eval_progress")
         ckpt_io.set_rng_state(ckpt["rng"])
         # The dataset is reloaded from data_dir; only the sampling stream continues from a fresh seed per resume.
         self.buffer.rng = np.random.default_rng([self.cfg.seed, self.step] + ([self.rank] if self.rank else []))
@@ -319,13 +323,29 @@ class OfflineTrainer:
         return self.dist.evaluate_on_main(lambda stop: self._evaluate(step, stop), self.evals, self.stop)
 
     def _evaluate(self, step: int, stop: StopRequest) -> bool:
+        """:meth:`_eval` in this process. A stop drops the episodes in progress and keeps those finished
+        (``eval_progress``, in the checkpoint written next) with the random states after them: the resumed run
+        continues the evaluation there, with the results an uninterrupted one would have (an evaluation of many
+        tasks x 10 episodes is hours on a CPU)."""
         if self.cfg.eval_episodes == 0:
             return True
         video: list | None = [] if self.cfg.save_video else None  # the first episode of the first task
+        progress = self.eval_progress
+        finished = dict(progress["tasks"]) if progress and progress["iteration"] == step else {}
+        rng = ckpt_io.rng_state()
+
+        def on_episodes(so_far: dict) -> None:
+            nonlocal finished, rng
+            finished, rng = so_far, ckpt_io.rng_state()
+
         out = evaluate_tasks(self.agent, self.env, self.cfg.eval_episodes, tasks=self.eval_ids,
-                             seed=eval_seed(self.cfg.seed, step), video=video, stop=stop)
+                             seed=eval_seed(self.cfg.seed, step), video=video, stop=stop, abandon=True,
+                             finished=finished, on_episodes=on_episodes)
         if out["stopped"]:
+            ckpt_io.set_rng_state(rng)
+            self.eval_progress = {"iteration": step, "tasks": finished} if any(finished.values()) else None
             return False
+        self.eval_progress = None
         row: dict = {"iteration": step, "normalized_score": out["normalized_score"]}
         for name, r in out["tasks"].items():
             row[f"episode_reward+{name}"] = r["episode_reward"]

@@ -199,6 +199,7 @@ class OnlineTrainer:
         self.env_resets: list[int] | None = [0] * self.num_envs  # resets of each env so far (None: old checkpoint)
         self.elapsed_before = 0.0  # wall time of earlier (resumed) segments
         self.evals: list[dict] = []
+        self.eval_progress: dict | None = None  # {"agent_step", "episodes"}: an evaluation a stop cut short
         self._t0 = time.time()
         resume_step = None
         notes: list[str] = []  # said once the logger exists
@@ -273,6 +274,8 @@ class OnlineTrainer:
             "num_envs": self.num_envs, "unstored_steps": unstored_steps,
             "pending_updates": self.pending_updates, "env_resets": self.env_resets,
             "action_rng": self._action_rng(),
+            # the episodes of an evaluation that a stop cut short, which the resumed run continues after
+            "eval_progress": self.eval_progress,
         }
 
     def save(self, step: int, unstored_steps: int = 0) -> None:
@@ -307,6 +310,7 @@ class OnlineTrainer:
         self.step, self.episodes, self.num_updates = t["step"], t["episodes"], t["num_updates"]
         self.elapsed_before, self.evals = t["elapsed"], list(t["evals"])
         self.pending_updates = t.get("pending_updates", 0)
+        self.eval_progress = t.get("eval_progress")
         resets = t.get("env_resets")
         self.env_resets = list(resets) if resets is not None and len(resets) == self.num_envs else None
         if ckpt.get("buffer") is not None:
@@ -365,7 +369,10 @@ class OnlineTrainer:
         return self.dist.evaluate_on_main(lambda stop: self._evaluate(step, stop), self.evals, self.stop)
 
     def _evaluate(self, step: int, stop: StopRequest) -> bool:
-        """:meth:`_eval` in this process (``stop``: what abandons it)."""
+        """:meth:`_eval` in this process (``stop``: what abandons it). A stop keeps the episodes finished before
+        it (``eval_progress``, in the checkpoint written next) and the random states after the last of them, so
+        the resumed run continues the evaluation with the next episode, exactly as an uninterrupted run would;
+        only the episode in progress runs again (a final evaluation of a 5M pixel model is hours here)."""
         episodes = self.cfg.eval_episodes
         if step >= self.cfg.steps and self.cfg.final_eval_episodes is not None:
             episodes = self.cfg.final_eval_episodes
@@ -376,16 +383,27 @@ class OnlineTrainer:
         # training envs, which are mid-episode when N > 1.
         warm_start = self.agent.plan_mean
         seed = eval_seed(self.cfg.seed, step)
-        # Planning draws from the global RNGs: a stop that cuts the evaluation short restores them, so the
-        # checkpoint written next holds the state from before the evaluation and the resumed run, which evaluates
-        # this step again, continues exactly as an uninterrupted one.
+        progress = self.eval_progress
+        finished = list(progress["episodes"]) if progress and progress["agent_step"] == step else []
+        # Planning draws from the global RNGs: a stop that cuts the evaluation short puts back their state after
+        # the last finished episode, so the checkpoint written next holds it (with those episodes) and the
+        # resumed run, which continues this evaluation, goes on exactly as an uninterrupted one.
         rng = ckpt_io.rng_state()
+
+        def on_episode(_i: int, result: dict) -> None:
+            nonlocal rng
+            finished.append(result)
+            rng = ckpt_io.rng_state()
+
         metrics = evaluate(self.agent, self.eval_env, episodes, seed=seed, video=video,
-                           task=0 if self.task_ids is not None else None, stop=stop, abandon=True)
+                           task=0 if self.task_ids is not None else None, stop=stop, abandon=True,
+                           finished=finished, on_episode=on_episode)
         self.agent.plan_mean = warm_start
         if metrics.pop("episodes") < episodes:
             ckpt_io.set_rng_state(rng)
+            self.eval_progress = {"agent_step": step, "episodes": finished} if finished else None
             return False
+        self.eval_progress = None
         row = {"agent_step": step, "episode": self.episodes, **metrics, "eval_episodes": episodes,
                "elapsed_time": self._elapsed()}
         self.evals.append(row)
