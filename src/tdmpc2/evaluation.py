@@ -32,9 +32,9 @@ def evaluate(
     episode are appended to it.
     ``task``: the task id within a multitask set (the env is reset to that task and the agent is conditioned on
     it). ``stop``: once set, no further episode starts (the result then has fewer than ``episodes``); with
-    ``abandon``, the episode in progress is dropped at its next agent step as well (training runs, which redo the
-    whole evaluation on resume: an evaluation episode is 500-1000 planning calls, minutes on a slow CPU and longer
-    than a scheduler's grace period after SIGTERM).
+    ``abandon``, the episode in progress is dropped at its next agent step as well (training runs, which keep the
+    finished episodes and run that one again on resume: an evaluation episode is 500-1000 planning calls, minutes
+    on a slow CPU and longer than a scheduler's grace period after SIGTERM).
     ``on_episode(i, result)``: called after episode ``i`` (0-based) with its reward, success and length, for
     progress output and for recording an evaluation in progress.
     ``finished``: the results (as ``on_episode`` received them) of the first episodes of this evaluation, run
