@@ -680,6 +680,32 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/fin
     seed=339331735 iterations=1   # 1 MPPI iteration: 933.5 (840 to 979)
 ```
 
+**finger-spin, seed 1 (874 at 100k frames, a pass): one initial state in ten where planning never starts.** Its
+100k-frame evaluation has nine episodes at 955 to 987 and one at 0 (its 50k-frame evaluation had one 0 of three
+too; no training episode, which plans with exploration noise, returned 0 after 10k frames). Played again on the
+same ten initial states with other random numbers for the planner, the finished model scores 876.1 with the third
+episode (reset seed 339331737) at 0 again: the failure belongs to that initial state, not to chance. There the
+finger starts folded, away from the spinner, and stays so for the whole episode: the planner's proximal action
+(median -0.84) holds that joint against the end of its range (-1.92 to -2.00 rad; the range ends at -110 degrees),
+the finger never touches the spinner, and the spinner never moves. `diagnose.py --planning` (float32
+eager, so not the fast path) finds the reacher-easy pattern: the model rates the plan at 176.8-177.3 and the
+prior's sequence at 175.4-175.9, both carried out and handed to the prior really spin the spinner (24-76 over 60
+agent steps), but replanning after each first action defers again: 0 with planning, 931 with the prior's mean
+alone. Unlike reacher-easy, the full optimization pays on the other states here:
+
+| on the ten initial states of the 100k evaluation | mean | returns |
+|---|---|---|
+| default (6 MPPI iterations) | 876.1 | 964, 973, **0**, 983, 975, 955, 976, 975, 978, 982 |
+| the policy prior's mean alone (`mpc=false`) | 923.3 | 908 to 933 |
+| 1 MPPI iteration (`iterations=1`) | 743.9 | 672 to 769 (the third: 739) |
+
+```bash
+python benchmarks/diagnose.py benchmarks/results/parity/finger-spin/1/1 \\
+    --checkpoint benchmarks/results/parity/finger-spin/1/1/models/final.pt --planning 339331737
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-spin/1/1/models/final.pt eval_episodes=10 \\
+    seed=339331735   # default planning: 876.1 (the third episode 0); mpc=false: 923.3; iterations=1: 743.9
+```
+
 ## Reproduce
 
 The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
