@@ -493,6 +493,10 @@ def parity_rows(out: Path) -> list[dict]:
                             if r.get("elapsed_time"):
                                 elapsed = max(elapsed or 0.0, float(r["elapsed_time"]))
                             frames = max(frames, int(float(r["step"])))
+            if final:
+                # A run stopped right after its last agent step logs one more training row (100,002 frames);
+                # a complete run has reached the panel's frames, which is what the table should say.
+                frames = min(frames, PARITY_FRAMES)
             machines: list[dict] = []
             if (run_dir / "machine.jsonl").is_file():
                 machines = [json.loads(line) for line in (run_dir / "machine.jsonl").read_text().splitlines()

@@ -88,11 +88,14 @@ def test_parity_rows_from_csv(learning, tmp_path, monkeypatch):
            header + "0,0,30,0,10,3\n10000,5000,200,0,600,3\n100000,50000,700,0,7200,10\n")
     _write(out / "cartpole-swingup" / "1" / "2" / "eval.csv",
            header + "0,0,25,0,10,3\n100000,50000,730,0,7000,10\n")
+    # the training row of the one agent step taken after the last evaluation, before the stop
+    _write(out / "cartpole-swingup" / "1" / "1" / "train.csv", "step,episode_reward,elapsed_time\n100002,5,7300\n")
     # walker-run model_size=1: still running at 20k frames
     _write(out / "walker-run" / "1" / "1" / "eval.csv", header + "0,0,30,0,10,3\n20000,10000,300,0,900,3\n")
     rows = {(r["task"], r["model_size"], r["obs"], r["seed"]): r for r in learning.parity_rows(out)}
     a, b = rows[("cartpole-swingup", 1, "state", 1)], rows[("cartpole-swingup", 1, "state", 2)]
     assert (a["final"], a["final_episodes"], b["final"]) == (700.0, 10, 730.0)
+    assert (a["frames"], a["elapsed"]) == (100_000, 7300.0)  # a complete run has reached the panel's frames
     assert a["published"] == [790.0, 868.0, 861.0]
     assert a["verdict"] == b["verdict"] == "pass"
     w = rows[("walker-run", 1, "state", 1)]
