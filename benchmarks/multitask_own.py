@@ -18,7 +18,8 @@ Stages (each is a ``tdmpc2`` command; rerunning the script skips what is done an
 The report (``<work>/report.md`` and ``report.json``, ``<work>/finetune.png`` when matplotlib is installed) has
 one row per task of the set (the single-task agent's last evaluation and its frames, the multitask model's return,
 both normalized as in the paper: return / 10 on DMControl, success x 100 on Meta-World) and the held-back task's
-finetuning and scratch returns at the frames both evaluated. Extra ``key=value`` after ``--`` go to the offline
+finetuning and scratch returns at the frames both evaluated (the scratch run's nearest evaluation, within one
+episode's frames). Extra ``key=value`` after ``--`` go to the offline
 training command (for example ``batch_size=256``).
 """
 
@@ -66,6 +67,20 @@ def online_curve(run: Path) -> list[tuple[int, float, float]]:
     for r in read_rows(run / "eval.csv"):
         success = float(r["episode_success"]) if r.get("episode_success") not in (None, "") else math.nan
         out.append((int(float(r["step"])), float(r["episode_reward"]), success))
+    return out
+
+
+def paired(fine: list[tuple[int, float, float]], scratch: list[tuple[int, float, float]],
+           tolerance: int = 1000) -> list[tuple[int, float, int, float]]:
+    """[(frames, finetune return, scratch frames, scratch return), ...]: each finetuning evaluation beside the
+    scratch run's evaluation nearest in frames, within ``tolerance`` frames (one DMControl episode). A run that
+    was stopped and resumed evaluates at the first episode end after each multiple of eval_freq (20,264 frames
+    rather than 20,000), so exact matching would drop its points."""
+    out = []
+    for f, r, _ in fine:
+        near = min(scratch, key=lambda c: abs(c[0] - f), default=None)
+        if near is not None and abs(near[0] - f) <= tolerance:
+            out.append((f, r, near[0], near[1]))
     return out
 
 
@@ -147,15 +162,14 @@ def report(args: argparse.Namespace, runs: list[Path], tasks: list[str], task_se
         rows.append({"task": task, "single_frames": frames, "single_return": s_ret, "single_score": s_score,
                      "multitask_return": m_ret, "multitask_score": m_score})
     fine_curve, scratch_curve = online_curve(fine), online_curve(scratch)
-    scratch_at = {f: r for f, r, _ in scratch_curve}
-    common = [(f, r, scratch_at[f]) for f, r, _ in fine_curve if f in scratch_at]
+    common = paired(fine_curve, scratch_curve)
     summary = {
         "task_set": task_set, "held_back": args.held_back, "model_size": args.model_size, "seed": args.seed,
         "offline_updates": int(float(last["iteration"])) if last else 0,
         "eval_episodes": args.eval_episodes, "tasks": rows,
         "single_normalized_score": sum(single_scores) / len(single_scores) if single_scores else math.nan,
         "multitask_normalized_score": float(last.get("normalized_score", "nan") or "nan"),
-        "finetune": [{"frames": f, "finetune": a, "scratch": b} for f, a, b in common],
+        "finetune": [{"frames": f, "finetune": a, "scratch_frames": g, "scratch": b} for f, a, g, b in common],
         "finetune_eval_episodes": args.finetune_eval_episodes, "scratch_run": str(scratch),
     }
     args.work.mkdir(parents=True, exist_ok=True)
@@ -174,8 +188,8 @@ def report(args: argparse.Namespace, runs: list[Path], tasks: list[str], task_se
     lines += ["", f"Normalized score: single-task agents {summary['single_normalized_score']:.1f}, multitask model "
               f"{summary['multitask_normalized_score']:.1f}.", "",
               f"Held-back task `{args.held_back}` ({args.finetune_eval_episodes} evaluation episodes per point):", "",
-              "| frames | finetuned from the multitask model | from scratch |", "|---|---|---|"]
-    lines += [f"| {f:,} | {a:.1f} | {b:.1f} |" for f, a, b in common]
+              "| frames | finetuned from the multitask model | from scratch (its frames) |", "|---|---|---|"]
+    lines += [f"| {f:,} | {a:.1f} | {b:.1f} ({g:,}) |" for f, a, g, b in common]
     (args.work / "report.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     try:
@@ -186,10 +200,14 @@ def report(args: argparse.Namespace, runs: list[Path], tasks: list[str], task_se
     except ImportError:
         print("(no plot: pip install 'tdmpc2[plot]')")
         return
+    # the scratch run may be a longer one (a learning-parity run): draw it over the finetuning's frames only
+    end = max((f for f, _, _ in fine_curve), default=0) + 1000
+    scratch_shown = [c for c in scratch_curve if c[0] <= end] if fine_curve else scratch_curve
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for curve, label in ((fine_curve, "finetuned from the multitask model"), (scratch_curve, "from scratch")):
+    for curve, label in ((fine_curve, "finetuned from the multitask model"), (scratch_shown, "from scratch")):
         if curve:
             ax.plot([c[0] for c in curve], [c[1] for c in curve], marker="o", label=label)
+    ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
     ax.set_xlabel("environment frames")
     ax.set_ylabel("return")
     ax.set_title(args.held_back)

@@ -30,7 +30,8 @@ def test_report_from_hand_written_runs(tmp_path):
         "0,1.0,10.0,0.0,5.0,0.0,1\n"
         "500,65.0,500.0,0.0,300.0,0.8,9\n")
     _run(work / "finetune", "reacher-easy", ["0,0,100.0", "10000,5000,600.0", "20000,10000,900.0"])
-    _run(work / "scratch", "reacher-easy", ["0,0,80.0", "20000,10000,700.0"])
+    # a resumed scratch run evaluates at the first episode end after 20,000 frames
+    _run(work / "scratch", "reacher-easy", ["0,0,80.0", "20264,10132,700.0", "40000,20000,950.0"])
     cmd = [sys.executable, str(ROOT / "benchmarks" / "multitask_own.py"), "--work", str(work), "--runs", f"{a},{b}",
            "--held-back", "reacher-easy", "--report-only"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
@@ -44,11 +45,12 @@ def test_report_from_hand_written_runs(tmp_path):
     assert rows["mw-drawer-open"]["single_score"] == 100.0 and rows["mw-drawer-open"]["multitask_score"] == 80.0
     assert report["single_normalized_score"] == (65.0 + 100.0) / 2
     assert report["multitask_normalized_score"] == 65.0  # as the offline run logged it
-    # only the frames both runs evaluated
-    assert report["finetune"] == [{"frames": 0, "finetune": 100.0, "scratch": 80.0},
-                                  {"frames": 20000, "finetune": 900.0, "scratch": 700.0}]
+    # each finetuning point beside the scratch point nearest in frames, within one episode (none near 10,000)
+    assert report["finetune"] == [{"frames": 0, "finetune": 100.0, "scratch_frames": 0, "scratch": 80.0},
+                                  {"frames": 20000, "finetune": 900.0, "scratch_frames": 20264, "scratch": 700.0}]
     md = (work / "report.md").read_text()
-    assert "| cartpole-swingup | 20,000 | 650.0 | 500.0 | 65.0 | 50.0 |" in md and "| 20,000 | 900.0 | 700.0 |" in md
+    assert "| cartpole-swingup | 20,000 | 650.0 | 500.0 | 65.0 | 50.0 |" in md
+    assert "| 20,000 | 900.0 | 700.0 (20,264) |" in md
 
 
 def test_held_back_task_must_not_be_in_the_set(tmp_path):
