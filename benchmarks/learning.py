@@ -710,6 +710,63 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-spin/1/1/models/fina
     seed=339331735   # default planning: 876.1 (the third episode 0); mpc=false: 923.3; iterations=1: 743.9
 ```
 
+**finger-turn-easy, seed 1 (390.7 at 100k frames, short of 434): each episode is all or nothing.** An episode either
+turns the spinner's tip into the target and holds it there (about 1000) or never does (about 0): the 100k-frame
+evaluation's episodes range from 0 to 1000, and of the last 60 training episodes (from 43k frames on) 27 are above
+900 and 26 below 100 (mean 497). The published seeds' 482 to 496 are the same one-in-two. Ten such episodes give a
+mean whose standard deviation is about 158 at a success rate of one half, so the pass line (0.9 x 482 = 434) is a
+third of a standard deviation below the published mean, and the ten initial states drawn decide much of it: on the
+ten of the 100k-frame evaluation the finished model's policy prior alone scores 290.1 (3 of 10), on 50 other initial
+states 477.0, so these ten were harder than most, and planning did better than the prior on them (390.7). Seed 2
+decides the task by the two-seed rule.
+
+```bash
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models/final.pt eval_episodes=10 \\
+    seed=339331735 mpc=false   # the prior alone on the 100k evaluation's states: 290.1
+tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models/final.pt eval_episodes=50 \\
+    seed=12345 mpc=false       # the prior alone on 50 other states: 477.0
+```
+
+**mw-drawer-open, seed 1 (success 0.00 at 100k frames, short of 0.8): the policy prior's entropy term.** Every
+evaluation up to 100k frames has success 0.00 (returns 850 to 1070), and from 10k frames on the training returns
+stay at 900 to 1040. That is the reward's caging part at its maximum (5 per simulator step, 200 simulator steps an
+episode) plus its opening part's floor with the drawer shut (about 0.12 of 1): the gripper goes to the handle and
+stays there. The value agrees: on the last 30 stored episodes (model at 54k frames) `diagnose.py` gives Q of 190
+to 208 against bootstrapped returns of 163 to 213, the value of 10 per agent step held for ever (10 / (1 - 0.95)
+= 200), with the reward model right (error below 0.3). An open drawer pays twice that, and success needs it at its
+end stop: fully open, the handle is 0.0300 from the goal, and success is a distance of at most 0.03 (the same in
+Meta-World v2: only the collision geoms carry mass, and they are unchanged). The task can be done in this
+environment: Meta-World's scripted `SawyerDrawerOpenV3Policy` through this package's wrapper succeeds in every
+episode (returns about 1350).
+
+What differs from the published runs is the policy prior. With the default entropy term (`entropy=reference`, the
+current reference code's, in which the tanh correction cancels) the prior's log_std climbs to its maximum (1.9 of
+2 from 20k frames on) and about 95% of its sampled actions lie within 1% of the bounds: a nearly random bang-bang
+policy, and its samples are what the TD targets and the planner's 24 proposals use. The same seed with the
+paper-era code's term (`entropy=paper`, that of the code the published curves date from; the same first 1,000
+random agent steps) keeps log_std near -0.3 with a third of the actions at the bounds, and learns the task (per entropy
+term: evaluation success over 3 episodes and its return; the training episodes of the 10k frames before each point that
+succeed, and their mean return; the prior's mean log_std and its share of actions at the bounds):
+
+| frames | reference | its training | log_std, at bounds | paper | its training | log_std, at bounds |
+|---|---|---|---|---|---|---|
+| 0 | 0.00 (235) | - | - | 0.00 (235) | - | - |
+| 10,000 | 0.00 (1069) | 0 of 50, 614 | 1.25, 88% | 0.67 (1096) | 0 of 50, 600 | -0.15, 52% |
+| 20,000 | 0.00 (982) | 1 of 50, 968 | 1.76, 94% | 0.33 (1725) | 23 of 50, 1328 | -0.30, 36% |
+| 30,000 | 0.00 (1019) | 7 of 50, 947 | 1.93, 95% | 0.67 (1519) | 22 of 50, 1449 | -0.35, 34% |
+
+The default run stays at 0.00 at every later point, 0.00 over 10 episodes at 100k frames. The `entropy=paper` run is
+one seed and continues to 100k frames; the default stays the current reference code's term until it
+has. The commands of both runs (each continues its run where it stopped):
+
+```bash
+python benchmarks/learning.py parity mw-drawer-open                  # entropy=reference (the default)
+python benchmarks/learning.py run --tasks mw-drawer-open --frames 100000 --seeds 1 \\
+    --out benchmarks/results/entropy-paper -- model_size=1 entropy=paper eval_freq=5000 eval_episodes=3 \\
+    final_eval_episodes=10 checkpoint_freq=2500 progress=false
+python benchmarks/diagnose.py benchmarks/results/parity/mw-drawer-open/1/1 --episodes 30
+```
+
 ## Reproduce
 
 The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
