@@ -728,7 +728,7 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models
 ```
 
 **mw-drawer-open, seed 1 (success 0.00 at 100k frames, short of 0.8): the policy prior's entropy term.** Every
-evaluation up to 100k frames has success 0.00 (returns 850 to 1070), and from 10k frames on the training returns
+evaluation up to 100k frames has success 0.00 (returns 845 to 1069), and from 10k frames on the training returns
 stay at 900 to 1040. That is the reward's caging part at its maximum (5 per simulator step, 200 simulator steps an
 episode) plus its opening part's floor with the drawer shut (about 0.12 of 1): the gripper goes to the handle and
 stays there. The value agrees: on the last 30 stored episodes (model at 54k frames) `diagnose.py` gives Q of 190
