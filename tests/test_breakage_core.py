@@ -196,7 +196,7 @@ def test_reference_entropy_scales_by_the_tasks_active_action_dims():
     """entropy=reference: scaled_entropy = -A_task * (pre-squash Gaussian log-prob), where the log-prob is summed
     over all 3 (padded) dims, masked ones contributing -0.5 ln(2 pi) each; A_task = 1 and 3 here. The noise eps is
     redrawn from the same seed; mean and log_std come from the network output, masked by hand."""
-    cfg = parse_overrides(tiny_overrides(task="mt30"))
+    cfg = parse_overrides(tiny_overrides(task="mt30", entropy="reference"))
     model = WorldModel(cfg, (5,), 3, action_dims=[1, 3])
     torch.nn.init.normal_(model.pi_net[-1].weight, std=0.5)
     z, task = torch.randn(2, cfg.latent_dim), torch.tensor([0, 1])

@@ -13,6 +13,8 @@ def test_defaults_are_the_papers():
     assert (c.consistency_coef, c.reward_coef, c.value_coef) == (20, 0.1, 0.1)
     assert (c.num_bins, c.vmin, c.vmax, c.num_q, c.dropout, c.simnorm_dim) == (101, -10, 10, 5, 0.01, 8)
     assert (c.min_std, c.max_std, c.temperature, c.entropy_coef) == (0.05, 2, 0.5, 1e-4)
+    # the paper-era code's entropy term, which made the published curves (spec §2.3)
+    assert c.entropy == "paper"
 
 
 def test_reference_command_line():
@@ -103,3 +105,27 @@ def test_mt30_19m_latent_size_applies_when_finetuning_from_mt30(tmp_path):
     assert (cfg.finetune_set, cfg.latent_dim) == ("mt30", 512)
     cfg, _ = resolve_finetune(parse_overrides(["task=walker-run", "model_size=5", f"finetune={path}"]))
     assert cfg.latent_dim == 512  # the 5M preset's own size, untouched
+
+
+def test_keep_run_settings_takes_only_run_defining_keys_not_given():
+    """A resumed run's recorded learning settings win over this version's defaults, unless the command line gives
+    them; what only steers the run (steps, evaluation, logging, fast paths) always comes from the command line.
+    A run recorded before the entropy key existed trained with the reference term."""
+    from tdmpc2.config import RUN_KEYS, given_keys, with_run_settings
+
+    saved = {**parse_overrides(["task=cartpole-swingup", "model_size=1", "entropy=reference", "horizon=5",
+                                "steps=100", "eval_freq=7", "compile=false"]).to_dict(), "unknown_old_key": 1}
+    args = ["task=cartpole-swingup", "steps=300", "eval_freq=50", "resume=true"]
+    cfg, kept = with_run_settings(parse_overrides(args), saved, given_keys(args))
+    assert (cfg.entropy, cfg.horizon, cfg.model_size, cfg.latent_dim, cfg.num_q) == ("reference", 5, 1, 128, 2)
+    assert (cfg.steps, cfg.eval_freq, cfg.compile) == (300, 50, None)
+    assert set(kept) >= {"entropy=reference", "horizon=5", "model_size=1", "latent_dim=128"}
+    # given on the command line: the command wins (model_size brings its preset's architecture keys)
+    args = [*args, "entropy=squashed", "model_size=5"]
+    cfg, kept = with_run_settings(parse_overrides(args), saved, given_keys(args))
+    assert (cfg.entropy, cfg.model_size, cfg.latent_dim, cfg.horizon) == ("squashed", 5, 512, 5)
+    assert kept == ["horizon=5"]
+    # recorded before the key existed
+    old = {k: v for k, v in saved.items() if k != "entropy"}
+    assert with_run_settings(parse_overrides(["resume=true"]), old, set())[0].entropy == "reference"
+    assert "steps" not in RUN_KEYS and "eval_freq" not in RUN_KEYS and "seed_steps" in RUN_KEYS

@@ -234,7 +234,7 @@ def test_policy_entropy_is_minus_the_squashed_log_prob():
 def test_planning_shaped_multitask_policy_scales_the_entropy_by_each_rows_dims():
     """z (N, S, L) with task ids (N, 1), as in planning: the reference entropy term is -A_row * (pre-squash
     log-prob) with A_row the row's active action dims (1 or 2 here)."""
-    m = model(2, act=2, action_dims=[1, 2], task="mt30", task_dim=8)
+    m = model(2, act=2, action_dims=[1, 2], task="mt30", task_dim=8, entropy="reference")
     nn.init.normal_(m.pi_net[-1].weight, std=0.5)
     z, task = torch.rand(2, 5, m.cfg.latent_dim), torch.tensor([[0], [1]])
     with torch.no_grad():

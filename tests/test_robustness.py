@@ -499,6 +499,34 @@ def test_resume_refuses_architecture_changes_and_logs_other_changes(tmp_path, ca
     assert resumed.train().num_updates == 240
 
 
+def test_a_resumed_run_keeps_its_own_learning_settings_unless_the_command_gives_them(tmp_path, capsys):
+    """A run started with entropy=reference (the former default) and resumed by a command that does not name
+    ``entropy`` keeps its own term (said on stderr), so a changed default cannot switch a run in the middle; a
+    command that gives the key again wins. Each resume trains on (updates ran, weights changed)."""
+    from tdmpc2.config import given_keys
+    from tdmpc2.train import train
+
+    first = trainer_for(tmp_path, "entropy=reference")
+    _stop_at_episode_end(first, 79)
+    assert first.train().interrupted
+    capsys.readouterr()
+    args = [*tiny_overrides(), *RUN, "steps=160", f"work_dir={tmp_path}", "resume=true"]
+    before = {k: v.clone() for k, v in first.agent.model.state_dict().items()}
+    assert parse_overrides(args).entropy == "paper"  # the default now
+    kept = train(parse_overrides(args), given=given_keys(args))
+    assert kept.agent.cfg.entropy == "reference"
+    assert "resuming with the run's own settings (not given on the command line): entropy=reference" \
+        in capsys.readouterr().err
+    assert kept.step == 160 and kept.num_updates > first.num_updates
+    after = kept.agent.model.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+
+    again = [*args[:-2], "steps=200", f"work_dir={tmp_path}", "resume=true", "entropy=squashed"]
+    given = train(parse_overrides(again), given=given_keys(again))
+    assert given.agent.cfg.entropy == "squashed" and given.num_updates > kept.num_updates
+    assert "resuming with the run's own settings" not in capsys.readouterr().err
+
+
 # -- compiled default path --------------------------------------------------------------------------------------
 def check_warm_up(agent, calls_made: list[dict]) -> None:
     """Wrap ``agent.warm_up`` (run by the trainer before its loop) to check that it runs every compiled graph and

@@ -15,7 +15,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from .config import Config, ConfigError, _closest, parse_overrides
+from .config import Config, ConfigError, _closest, given_keys, parse_overrides
 
 USAGE = __doc__
 
@@ -224,7 +224,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .train import train
 
             cfg = parse_overrides(args)
-            result = train(cfg)
+            result = train(cfg, given=given_keys(args))
+            cfg = result.agent.cfg  # a resumed run may have kept settings of its own (train.keep_run_settings)
             from .distributed import launched_rank
 
             # offline multitask: steps are updates

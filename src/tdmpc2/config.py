@@ -139,12 +139,15 @@ class Config:
     log_std_min: float = -10.0
     log_std_max: float = 2.0
     entropy_coef: float = 1e-4
-    # ours: the policy loss's entropy term. "reference" (the default): the current reference code's -A * pre-squash
-    # log-prob, where the tanh correction cancels (spec §2.3, §8.3); "squashed": -log pi(a|z) of the tanh-squashed
-    # policy (the entropy SAC and the paper's formula mean; about A times smaller, so entropy_coef may need
-    # retuning); "paper": the paper-era code's formula (spec §2.3: first commit b67b21c, the code the published
-    # curves date from), with the tanh correction at weight 1. Upstream issues #44, #76.
-    entropy: str = "reference"
+    # ours: the policy loss's entropy term. "paper" (the default): the paper-era code's formula (spec §2.3: first
+    # commit b67b21c, the code the published curves date from), -A * pre-squash Gaussian log-prob plus the tanh
+    # correction at weight 1. "reference": the current reference code's term, in which the tanh correction cancels
+    # (spec §2.3, §8.3); on our panel it left the prior's log_std near its maximum with most sampled actions at
+    # the bounds (docs/results.md). "squashed": -log pi(a|z) of the tanh-squashed policy (the entropy SAC and the
+    # paper's formula mean; about A times smaller, so entropy_coef may need retuning). Upstream issues #44, #76.
+    # We follow the spec here, where it and the current reference code differ: it describes what produced the
+    # published results.
+    entropy: str = "paper"
 
     # critic
     num_bins: int = 101
@@ -259,7 +262,7 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "dtype": ("auto", "float32", "bfloat16"),
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
-    "entropy": ("reference", "squashed", "paper"),
+    "entropy": ("paper", "reference", "squashed"),
     "nonfinite": ("error", "skip_episode"),
 }
 
@@ -359,7 +362,9 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
                    "none: max(1000, 5 x episode length)"),
     "buffer_sampling": (_OPT, "trajectory = the reference's (episode, then start); window = uniform over windows"),
     "entropy_coef": (_OPT, "weight of the policy entropy bonus"),
-    "entropy": (_OPT, "entropy term: reference (published code), squashed (-log pi of the squashed policy), paper"),
+    "entropy": (_OPT, "entropy term: paper (the paper-era code's, which made the published curves), reference "
+                      "(the current reference code's, tanh correction cancelled), squashed (-log pi of the squashed "
+                      "policy)"),
     # evaluation and logging
     "checkpoint": (_EVAL, "evaluate: the checkpoint file (ours or an official one)"),
     "eval_episodes": (_EVAL, "episodes per evaluation (per task for task sets); 0 = no evaluation"),
@@ -604,3 +609,44 @@ def planning_iterations(cfg: Config, action_dim: int) -> int:
     """MPPI iterations: +2 for high-dimensional action spaces (A >= 20), as in the reference."""
     return cfg.iterations + 2 * int(action_dim >= 20)
 
+
+
+# Keys that define what a run learns (its task and environment, model, planning and optimization): a resumed run
+# keeps its own recorded values of these unless the command line gives them again (with_run_settings), so that a
+# default changed by a later version cannot change a run in the middle. Not among them: steps (a run may be
+# lengthened), the collection layout (num_envs, vector_backend), evaluation, logging, fast paths and run control.
+RUN_KEYS: tuple[str, ...] = tuple(
+    key for key, (group, *_) in KEY_HELP.items()
+    if group in (_ENV, _MODEL, _PLAN, _OPT) and key not in ("steps", "num_envs", "vector_backend")
+)
+# What a run recorded before a key existed trained with: the default of the version that wrote it.
+RUN_KEY_FORMER_DEFAULTS: dict[str, Any] = {"entropy": "reference"}
+
+
+def given_keys(args: list[str] | tuple[str, ...]) -> set[str]:
+    """The keys a ``key=value`` command line sets, with the architecture keys that a ``model_size`` preset sets."""
+    keys = {arg.removeprefix("--").removeprefix("+").split("=", 1)[0].strip() for arg in args if "=" in arg}
+    if "model_size" in keys:
+        keys |= {k for preset in MODEL_SIZES.values() for k in preset} | {"latent_dim"}
+    return keys
+
+
+def with_run_settings(cfg: Config, saved: dict[str, Any], given: set[str]) -> tuple[Config, list[str]]:
+    """``cfg`` with a run's own recorded values (``saved``: its config.json or checkpoint config) of every
+    :data:`RUN_KEYS` key that the command line did not give (``given``, :func:`given_keys`); and ``key=value`` for
+    each value so kept that differs from ``cfg``'s. A key recorded before it existed takes the value runs then
+    trained with (:data:`RUN_KEY_FORMER_DEFAULTS`)."""
+    saved = {**RUN_KEY_FORMER_DEFAULTS, **saved}
+    known = {f.name for f in fields(Config)}
+    keep: dict[str, Any] = {}
+    for key in RUN_KEYS:
+        if key in given or key not in saved or key not in known:
+            continue
+        value, current = saved[key], getattr(cfg, key)
+        if isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if value != current:
+            keep[key] = value
+    if not keep:
+        return cfg, []
+    return validate(dataclasses.replace(cfg, **keep)), [f"{k}={v}" for k, v in keep.items()]

@@ -4,19 +4,59 @@ task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`)."""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
 from . import distributed
-from .config import Config
+from .config import Config, with_run_settings
 from .runs import TrainResult
 from .stop import StopRequest
 from .trainer import OnlineTrainer
 
 
-def train(cfg: Config, stop: StopRequest | None = None) -> TrainResult:
+def recorded_settings(run_dir: Path) -> dict[str, Any] | None:
+    """The configuration a run in ``run_dir`` recorded (its config.json, else its resume checkpoint's), or None
+    when there is no checkpoint to resume from (the run then starts afresh with the settings given)."""
+    from .checkpoint import checkpoint_exists, load_latest
+
+    ckpt = run_dir / "models" / "checkpoint.pt"
+    if not checkpoint_exists(ckpt):
+        return None
+    try:
+        return json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        try:
+            return load_latest(ckpt)[0].get("config") or {}
+        except Exception:  # the trainer says what is wrong with the checkpoint when it resumes
+            return None
+
+
+def keep_run_settings(cfg: Config, given: set[str]) -> Config:
+    """``resume=true``: ``cfg`` with the run's own recorded learning settings (``config.RUN_KEYS``) where the
+    command line (``given`` keys) did not set them, so that a resumed run continues as it started even after a
+    default changed; the kept values that differ from this version's defaults are said on stderr."""
+    saved = recorded_settings(cfg.run_dir) if cfg.resume else None
+    if saved is None:
+        return cfg
+    cfg, kept = with_run_settings(cfg, saved, given)
+    if kept and distributed.launched_rank() == 0:
+        print("note: resuming with the run's own settings (not given on the command line): " + ", ".join(kept),
+              file=sys.stderr, flush=True)
+    return cfg
+
+
+def train(cfg: Config, stop: StopRequest | None = None, given: set[str] | None = None) -> TrainResult:
     """Train an agent on ``cfg.task``: online for single tasks (:class:`OnlineTrainer`), offline from the dataset for
     the task sets mt30/mt80 (:class:`tdmpc2.offline.OfflineTrainer`), as the reference's train.py. SIGINT/SIGTERM
     already stop at a safe point while the trainer is being built (envs, a resumed checkpoint, the dataset).
     Started by ``torchrun --nproc_per_node=N``, the run is data-parallel over the N processes
-    (:mod:`tdmpc2.distributed`)."""
+    (:mod:`tdmpc2.distributed`). ``given``: the keys the command line set (``config.given_keys``); a resumed run
+    keeps its own recorded learning settings for the others (:func:`keep_run_settings`). None: ``cfg`` is used
+    as it is."""
+    if given is not None:
+        cfg = keep_run_settings(cfg, given)
     stop = stop if stop is not None else StopRequest()
     with stop.handle_signals():
         # Under torchrun (WORLD_SIZE > 1): join the data-parallel run (tdmpc2.distributed); a stop is then agreed
@@ -35,4 +75,4 @@ def train(cfg: Config, stop: StopRequest | None = None) -> TrainResult:
                 dist.close()
 
 
-__all__ = ["train"]
+__all__ = ["keep_run_settings", "recorded_settings", "train"]
