@@ -74,6 +74,10 @@ PANEL = [
     ("reacher-easy", 5, "state"),
 ]
 PARITY_FRAMES = 100_000
+# The panel under the default configuration (entropy=paper). The first panel, run while the default entropy term
+# was the current reference code's, stays where it ran, as a record: its runs keep entropy=reference when resumed.
+PARITY_OUT = "benchmarks/results/parity-entropy-paper"
+REFERENCE_TERM_OUT = "benchmarks/results/parity"
 PARITY_PROTOCOL = ["eval_freq=5000", "eval_episodes=3", "final_eval_episodes=10", "checkpoint_freq=2500"]
 
 
@@ -468,8 +472,10 @@ def published_at(task: str, obs: str, frames: int = PARITY_FRAMES) -> list[float
     return [interp(c, frames) for _, c in sorted(read_curve(path, metric_for(task)).items())]
 
 
-def parity_rows(out: Path) -> list[dict]:
-    """One row per panel run directory found under ``out`` (plus a pending row for panel entries not started)."""
+def parity_rows(out: Path, record: bool = False) -> list[dict]:
+    """One row per panel run directory found under ``out`` (plus a pending row for panel entries not started).
+    ``record``: ``out`` holds the first panel (entropy=reference), kept as a record and not continued: its rows say
+    so (:func:`result_cell`) and its runs are drawn dashed (:func:`line_style`)."""
     import json
 
     rows = []
@@ -505,7 +511,9 @@ def parity_rows(out: Path) -> list[dict]:
                          "dir": run_dir,
                          "evals": evals, "final": ours[seed], "final_episodes": final[1] if final else None,
                          "frames": frames, "published": published, "elapsed": elapsed,
-                         "speed": run_speed(run_dir), "machines": machines, "started": bool(evals)})
+                         "speed": run_speed(run_dir), "machines": machines,
+                         # started: evaluated, or begun (a start writes machine.jsonl before the first evaluation)
+                         "started": bool(evals or machines), "record": record, "seeds": seeds or [1]})
         status = verdict(task, ours, published) if published else "n/a"
         for r in rows:
             if (r["task"], r["model_size"], r["obs"]) == (task, model_size, obs):
@@ -521,23 +529,26 @@ def _fmt(metric: str, v: float | None) -> str:
 
 def result_cell(r: dict) -> str:
     """The results table's verdict for one run row of :func:`parity_rows`; a run still going also shows its
-    latest evaluation, e.g. ``running (last evaluation 869 at 50,218 frames)``."""
+    latest evaluation, e.g. ``running (last evaluation 869 at 50,218 frames)``. A row of the record panel
+    (``record``: not continued) says where its run stopped instead, e.g. ``short; seed 2 not run``."""
+    record = r.get("record", False)
     if r["verdict"] != "pending":
         return r["verdict"]
     if not r["started"]:
-        return "not started"
+        return "not run" if record else "not started"
     if r["final"] is not None:
-        return "pending (seed 2)"
+        if not record:
+            return "pending (seed 2)"
+        return "short; seed 2 not finished" if 2 in r.get("seeds", []) else "short; seed 2 not run"
+    if not r["evals"]:
+        return "stopped before its first evaluation (not continued)" if record else "running (no evaluation yet)"
     last = max(r["evals"])
-    return f"running (last evaluation {_fmt(r['metric'], r['evals'][last][0])} at {last:,} frames)"
+    latest = f"last evaluation {_fmt(r['metric'], r['evals'][last][0])} at {last:,} frames"
+    return f"stopped at {r['frames']:,} frames (not continued; {latest})" if record else f"running ({latest})"
 
 
-def parity_report(args: argparse.Namespace) -> None:
-    """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``)."""
-    out, page, plots = Path(args.out), Path(args.page), Path(args.plots)
-    rows = parity_rows(out)
-    plots.mkdir(parents=True, exist_ok=True)
-    rel = lambda path: Path(__import__("os").path.relpath(path, page.parent)).as_posix()
+def parity_table(rows: list[dict]) -> list[str]:
+    """The results table (markdown lines) of one panel's rows (:func:`parity_rows`)."""
     table = ["| task | obs | model size | seed | ours at 100k frames | frames reached | published TD-MPC2 seeds at "
              "100k | pass at | result | wall time | agent steps/s | numerics |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -545,43 +556,79 @@ def parity_report(args: argparse.Namespace) -> None:
         m = r["metric"]
         pub = ", ".join(_fmt(m, v) for v in r["published"]) or "n/a"
         threshold = _fmt(m, pass_threshold(r["task"], r["published"])) if r["published"] else "-"
-        result = result_cell(r)
         wall = f"{r['elapsed'] / 3600:.1f} h" if r["elapsed"] else "-"
         speed = f"{r['speed']:.1f}" if r["speed"] else "-"
         table.append(f"| {r['task']} | {r['obs']} | {r['model_size']} | {r['seed']} | {_fmt(m, r['final'])} | "
-                     f"{r['frames']:,} | {pub} | {threshold} | {result} | {wall} | {speed} | "
+                     f"{r['frames']:,} | {pub} | {threshold} | {result_cell(r)} | {wall} | {speed} | "
                      f"{run_numerics(r['machines']) if r['machines'] else '-'} |")
+    return table
+
+
+def machines_line(rows: list[dict]) -> str:
+    """The machines the rows' runs trained on (from their machine.jsonl), for the line under a table."""
+    machines = sorted({m["cpu"] + f", {m['cores']} cores" + (f", {'/'.join(m['isa'])}" if m.get("isa") else "")
+                       for r in rows for m in r["machines"]})
+    return "; ".join(machines) or "-"
+
+
+def panel_entry(task: str, model_size: int, obs: str) -> str:
+    """The ``parity`` argument of a panel entry: ``task[:model_size[:obs]]`` (inverse of :func:`parse_entry`)."""
+    return task if (model_size, obs) == (1, "state") else f"{task}:{model_size}" + (":rgb" if obs == "rgb" else "")
+
+
+def record_command(entry: str, seed: int, record_out: str = REFERENCE_TERM_OUT) -> str:
+    """The command that continues (or, for a seed not run, starts) a run of the record panel: its folder, and the
+    entropy term it ran with given explicitly; a resumed run would keep its recorded term anyway (a resumed run
+    keeps its recorded learning settings), a fresh one would otherwise take the default."""
+    return f"python benchmarks/learning.py parity {entry} --seeds {seed} --out {record_out} -- entropy=reference"
+
+
+def parity_report(args: argparse.Namespace) -> None:
+    """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``)."""
+    out, page, plots = Path(args.out), Path(args.page), Path(args.plots)
+    rows = parity_rows(out)
+    # The first panel (entropy=reference), after the default one: its table, and its runs dashed in the figures.
+    record_out = getattr(args, "reference_term_out", None)
+    record_out = Path(record_out) if record_out and Path(record_out).resolve() != out.resolve() else None
+    record_rows = parity_rows(record_out, record=True) if record_out is not None and record_out.is_dir() else []
+    plots.mkdir(parents=True, exist_ok=True)
+    rel = lambda path: Path(__import__("os").path.relpath(path, page.parent)).as_posix()
+    table, record_table = parity_table(rows), parity_table(record_rows)
     figures, signals = [], []
     for task, obs in dict.fromkeys((t, o) for t, _, o in PANEL):
         name = task + ("-rgb" if obs == "rgb" else "")
         path = plots / f"{name}.png"
-        ran = [r for r in rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]]
+        ran = [r for r in rows + record_rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]]
         if _plot_parity(task, obs, ran, path):
             figures.append(f"![{name}]({rel(path)})")
         if _plot_signals(name, ran, plots / f"{name}-signals.png"):
             signals.append(f"![{name} training signals]({rel(plots / f'{name}-signals.png')})")
-    machines = sorted({m["cpu"] + f", {m['cores']} cores" + (f", {'/'.join(m['isa'])}" if m.get("isa") else "")
-                       for r in rows for m in r["machines"]})
-    commands = []
-    for task, model_size, obs in PANEL:
-        entry = task if (model_size, obs) == (1, "state") else f"{task}:{model_size}" + (":rgb" if obs == "rgb" else "")
-        commands.append(f"OMP_NUM_THREADS=1 python benchmarks/learning.py parity {entry} --seeds 1")
+    commands = [f"OMP_NUM_THREADS=1 python benchmarks/learning.py parity {panel_entry(*e)} --seeds 1" for e in PANEL]
     example = " ".join(["tdmpc2", *parity_command("cartpole-swingup", 1, "state", 1, out)[3:]])
+    shown_record = (record_out or Path(REFERENCE_TERM_OUT)).as_posix()
     text = PAGE.format(table="\n".join(table), figures="\n\n".join(figures) or "(no runs yet)",
-                       signals="\n\n".join(signals) or "(no runs yet)",
-                       machines="; ".join(machines) or "-", commands="\n".join(commands), example=example,
+                       signals="\n\n".join(signals) or "(no runs yet)", machines=machines_line(rows),
+                       record_table="\n".join(record_table) if record_rows else "(no runs found)",
+                       record_machines=machines_line(record_rows), record_out=shown_record,
+                       record_command=record_command("finger-turn-easy", 2, shown_record),
+                       out=out.as_posix(), commands="\n".join(commands), example=example,
                        protocol=" ".join(PARITY_PROTOCOL))
     page.parent.mkdir(parents=True, exist_ok=True)
     page.write_text(text)
     print("\n".join(table))
+    if record_rows:
+        print(f"\nthe first panel (entropy=reference, {shown_record}):")
+        print("\n".join(record_table))
 
 
 PAGE = """# Learning results
 
-TD-MPC2 trained with this package's defaults (the paper's hyperparameters; on a CPU the default fast numerics)
-against the published TD-MPC2 curves (`step` = environment frames, action repeat 2). A run **passes** at 100k
-frames when its return is at least 0.9 x the lowest published seed (Meta-World: a success rate of at least 0.8);
-where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and 2 does.
+TD-MPC2 trained with this package's defaults (the paper's hyperparameters, with the policy loss's entropy term of
+the paper-era code, `entropy=paper`; on a CPU the default fast numerics) against the published TD-MPC2 curves
+(`step` = environment frames, action repeat 2). An earlier run of the same panel with the former default entropy
+term, `entropy=reference`, is kept as a record below ([The first panel](#the-first-panel-entropyreference)).
+A run **passes** at 100k frames when its return is at least 0.9 x the lowest published seed (Meta-World: a success
+rate of at least 0.8); where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and 2 does.
 
 **Protocol.** 100,000 environment frames (50,000 agent steps). Evaluation every 10k frames with 3 episodes, and at
 100k frames with 10 episodes (the published curves' protocol); no exploration noise in evaluation. One run per
@@ -602,8 +649,9 @@ Machines: {machines}.
 
 ## Curves
 
-Ours (black: model_size=1; red: model_size=5) over the published TD-MPC2 seeds (blue; pixels: the published pixel
-runs) and, where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
+Ours (black: model_size=1; red: model_size=5; solid: this panel, `entropy=paper`; dashed, with open markers: the
+first panel, `entropy=reference`) over the published TD-MPC2 seeds (blue; pixels: the published pixel runs) and,
+where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
 Vertical bars on our curves span the lowest to the highest episode return of an evaluation (where logged).
 
 {figures}
@@ -618,7 +666,9 @@ its mean log_std (at most `log_std_max` = 2) and the share of its sampled action
 the planner's final std at the first step (between `min_std` = 0.05 and `max_std` = 2; the scale of the
 exploration noise) and the share of its final elites' score held by the policy prior's 24 trajectories (the
 chance that the executed action is one of theirs). The first point after the 2,500 seed steps averages the
-2,500 pretraining updates.
+2,500 pretraining updates. Solid lines are this panel's runs (`entropy=paper`), dashed ones the first panel's
+(`entropy=reference`), so the prior's log_std and its share of actions at the bounds can be compared between the
+two terms.
 
 {signals}
 
@@ -631,7 +681,28 @@ reached the rewarded states yet look different there. With `--planning SEED` it 
 sequence: the model's value of each and what each really returns when carried out and then handed to the prior
 (on a copy of the simulator state), with the episode's return with planning and with the prior alone.
 
+## The first panel: entropy=reference
+
+The panel was first run with the former default entropy term, `entropy=reference`: the current reference code's,
+`-A x` the pre-squash Gaussian log-prob, in which the tanh correction cancels. Under it the policy prior's mean
+log_std sat near its maximum of 2 in most runs: over their last ten training episodes it was 1.5 to 2.0, with 87%
+to 99% of the sampled actions within 1% of the bounds, in six of the nine runs that log it (cup-catch, finger-spin
+and the pixel run: -1.8 to -0.3, with 34% to 55%; the dashed lines of the training signals above). mw-drawer-open
+stayed at success 0.00 up to 100k frames (Findings). The default is now `entropy=paper`, the term of the
+paper-era code (the reference implementation's first commit, b67b21c, from which the published curves date: the
+same `-A x` pre-squash log-prob plus the tanh correction at weight 1), and the panel above is run with it.
+
+The first panel's runs stay where they ran, as a record (same protocol and pass rule), and are not continued:
+where a seed 1 finished short of its pass line its seed 2 was not run, and the pixel run stopped before 100k
+frames. Their folders: `{record_out}/<task>[-rgb]/<model_size>/<seed>/`.
+
+{record_table}
+
+Machines: {record_machines}.
+
 ## Findings
+
+The findings below are about the first panel's runs (`entropy=reference`, in `{record_out}/`).
 
 **reacher-easy, seed 1 (674 at 100k frames): planning loses to the policy prior on this model.** On the same 10
 initial states as its 100k-frame evaluation (`seed=339331735`, the seed that evaluation used), the finished model
@@ -718,7 +789,8 @@ mean whose standard deviation is about 158 at a success rate of one half, so the
 third of a standard deviation below the published mean, and the ten initial states drawn decide much of it: on the
 ten of the 100k-frame evaluation the finished model's policy prior alone scores 290.1 (3 of 10), on 50 other initial
 states 477.0, so these ten were harder than most, and planning did better than the prior on them (390.7). Seed 2
-decides the task by the two-seed rule.
+would decide the task by the two-seed rule; the first panel has no seed 2 (the panel above runs the task again with
+`entropy=paper`).
 
 ```bash
 tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models/final.pt eval_episodes=10 \\
@@ -727,26 +799,27 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models
     seed=12345 mpc=false       # the prior alone on 50 other states: 477.0
 ```
 
-**mw-drawer-open, seed 1 (success 0.00 at 100k frames, short of 0.8): the policy prior's entropy term.** Every
-evaluation up to 100k frames has success 0.00 (returns 845 to 1069), and from 10k frames on the training returns
-stay at 900 to 1040. That is the reward's caging part at its maximum (5 per simulator step, 200 simulator steps an
-episode) plus its opening part's floor with the drawer shut (about 0.12 of 1): the gripper goes to the handle and
-stays there. The value agrees: on the last 30 stored episodes (model at 54k frames) `diagnose.py` gives Q of 190
-to 208 against bootstrapped returns of 163 to 213, the value of 10 per agent step held for ever (10 / (1 - 0.95)
-= 200), with the reward model right (error below 0.3). An open drawer pays twice that, and success needs it at its
-end stop: fully open, the handle is 0.0300 from the goal, and success is a distance of at most 0.03 (the same in
-Meta-World v2: only the collision geoms carry mass, and they are unchanged). The task can be done in this
-environment: Meta-World's scripted `SawyerDrawerOpenV3Policy` through this package's wrapper succeeds in every
-episode (returns about 1350).
+**mw-drawer-open, seed 1 (success 0.00 at 100k frames with `entropy=reference`, short of 0.8): the policy prior's
+entropy term.** In the first panel every evaluation up to 100k frames has success 0.00 (returns 845 to 1069), and
+from 10k frames on the training returns stay at 900 to 1040. That is the reward's caging part at its maximum (5 per
+simulator step, 200 simulator steps an episode) plus its opening part's floor with the drawer shut (about 0.12 of
+1): the gripper goes to the handle and stays there. The value agrees: on the last 30 stored episodes (model at 54k
+frames) `diagnose.py` gives Q of 190 to 208 against bootstrapped returns of 163 to 213, the value of 10 per agent
+step held for ever (10 / (1 - 0.95) = 200), with the reward model right (error below 0.3). An open drawer pays twice
+that, and success needs it at its end stop: fully open, the handle is 0.0300 from the goal, and success is a
+distance of at most 0.03 (the same in Meta-World v2: only the collision geoms carry mass, and they are unchanged).
+The task can be done in this environment: Meta-World's scripted `SawyerDrawerOpenV3Policy` through this package's
+wrapper succeeds in every episode (returns about 1350).
 
-What differs from the published runs is the policy prior. With the default entropy term (`entropy=reference`, the
-current reference code's, in which the tanh correction cancels) the prior's log_std climbs to its maximum (1.9 of
-2 from 20k frames on) and about 95% of its sampled actions lie within 1% of the bounds: a nearly random bang-bang
-policy, and its samples are what the TD targets and the planner's 24 proposals use. The same seed with the
-paper-era code's term (`entropy=paper`, that of the code the published curves date from; the same first 1,000
-random agent steps) keeps log_std near -0.3 with a third of the actions at the bounds, and learns the task (per entropy
-term: evaluation success over 3 episodes and its return; the training episodes of the 10k frames before each point that
-succeed, and their mean return; the prior's mean log_std and its share of actions at the bounds):
+What differs from the published runs is the policy prior. With the former default entropy term
+(`entropy=reference`, the current reference code's, in which the tanh correction cancels) the prior's log_std
+climbs to its maximum (1.9 of 2 from 20k frames on) and about 95% of its sampled actions lie within 1% of the
+bounds: a nearly random bang-bang policy, and its samples are what the TD targets and the planner's 24 proposals
+use. The same seed with the paper-era code's term (`entropy=paper`, now the default, that of the code the
+published curves date from; the same first 1,000 random agent steps) keeps log_std near -0.3 with a third of the
+actions at the bounds, and learns the task (per entropy term: evaluation success over 3 episodes and its return;
+the training episodes of the 10k frames before each point that succeed, and their mean return; the prior's mean
+log_std and its share of actions at the bounds):
 
 | frames | reference | its training | log_std, at bounds | paper | its training | log_std, at bounds |
 |---|---|---|---|---|---|---|
@@ -755,15 +828,16 @@ succeed, and their mean return; the prior's mean log_std and its share of action
 | 20,000 | 0.00 (982) | 1 of 50, 968 | 1.76, 94% | 0.33 (1725) | 23 of 50, 1328 | -0.30, 36% |
 | 30,000 | 0.00 (1019) | 7 of 50, 947 | 1.93, 95% | 0.67 (1519) | 22 of 50, 1449 | -0.35, 34% |
 
-The default run stays at 0.00 at every later point, 0.00 over 10 episodes at 100k frames. The `entropy=paper` run is
-one seed and continues to 100k frames; the default stays the current reference code's term until it
-has. The commands of both runs (each continues its run where it stopped):
+The `entropy=reference` run stays at 0.00 at every later point, 0.00 over 10 episodes at 100k frames. The
+`entropy=paper` run was trained in `benchmarks/results/entropy-paper/mw-drawer-open/1/`; this panel's
+mw-drawer-open seed 1 continues it from its checkpoint at 30k frames to 100k
+(`{out}/mw-drawer-open/1/1`), and its table row and curve above carry it on. The commands of both
+(the first continues the default panel's run where it stopped; the second is the first panel's run, complete, so
+the runner skips it: with another `--out` it trains afresh with the same term):
 
 ```bash
-python benchmarks/learning.py parity mw-drawer-open                  # entropy=reference (the default)
-python benchmarks/learning.py run --tasks mw-drawer-open --frames 100000 --seeds 1 \\
-    --out benchmarks/results/entropy-paper -- model_size=1 entropy=paper eval_freq=5000 eval_episodes=3 \\
-    final_eval_episodes=10 checkpoint_freq=2500 progress=false
+python benchmarks/learning.py parity mw-drawer-open --seeds 1       # entropy=paper (the default)
+python benchmarks/learning.py parity mw-drawer-open --seeds 1 --out {record_out} -- entropy=reference
 python benchmarks/diagnose.py benchmarks/results/parity/mw-drawer-open/1/1 --episodes 30
 ```
 
@@ -781,11 +855,11 @@ Each run is resumable: the same command continues it from its last checkpoint (t
 folder, is part of the run's state). Ctrl-C or SIGTERM to the script stops the runs in progress at their next safe
 point, with a checkpoint, and starts no further run. A run folder is held by the process training in it, so a
 second runner on the same machine leaves that run alone. Results land in
-`benchmarks/results/parity/<task>[-rgb]/<model_size>/<seed>/` (`eval.csv`, `train.csv`, `config.json`,
-`machine.jsonl`); this page is rebuilt by `python benchmarks/learning.py report --parity`. To continue stopped runs
-on another machine through git, `python benchmarks/learning.py files` prints the commands that commit what they
-need (a run's latest checkpoint and replay buffer; a pixel run's buffer without its frames, which the resumed run
-renders again). One run alone:
+`{out}/<task>[-rgb]/<model_size>/<seed>/`
+(`eval.csv`, `train.csv`, `config.json`, `machine.jsonl`); this page is rebuilt by
+`python benchmarks/learning.py report --parity`. To continue stopped runs on another machine through git,
+`python benchmarks/learning.py files` prints the commands that commit what they need (a run's latest checkpoint
+and replay buffer; a pixel run's buffer without its frames, which the resumed run renders again). One run alone:
 
 ```bash
 {commands}
@@ -796,11 +870,38 @@ Each is `tdmpc2 train` with the panel's protocol ({protocol}), e.g.
 ```bash
 {example}
 ```
+
+The first panel's runs take `--out {record_out}` (and `files --out {record_out}`).
+A resumed run keeps the learning settings it recorded, `entropy=reference` among them, whatever the default; a run
+that starts there afresh (a seed not run yet) takes the default unless the term is given after `--`, which the
+runner passes on to `tdmpc2 train` (harmless for a resumed run), e.g.
+
+```bash
+{record_command}
+```
 """
 
 
+def line_style(r: dict) -> str:
+    """How a run row (:func:`parity_rows`) is drawn: solid for the default panel (entropy=paper), dashed for the
+    first panel's runs (``record``: entropy=reference)."""
+    return "--" if r.get("record") else "-"
+
+
+def run_color(r: dict) -> str:
+    """The colour of a run's line: black for model_size=1, red for model_size=5 (either panel)."""
+    return "black" if r["model_size"] == 1 else "tab:red"
+
+
+def run_label(r: dict) -> str:
+    """A run's legend entry, naming its panel's entropy term (the line style says the same: :func:`line_style`)."""
+    term = "entropy=reference (first panel)" if r.get("record") else "entropy=paper"
+    return f"{term}, model_size={r['model_size']}, seed {r['seed']}"
+
+
 def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
-    """Our runs of one task (every model size and seed) over the published curves up to 200k frames."""
+    """Our runs of one task (every model size and seed; the first panel's dashed: :func:`line_style`) over the
+    published curves up to 200k frames."""
     plt = _pyplot()
     if plt is None:
         return False
@@ -818,9 +919,9 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
                     label=f"{label} (published)" if i == 0 else None)
     for r in rows:
         pts = sorted((x, v) for x, (v, _, _) in r["evals"].items())
-        color = "black" if r["model_size"] == 1 else "tab:red"
-        ax.plot(*zip(*pts, strict=True), color=color, marker="o", ms=3,
-                label=f"ours, model_size={r['model_size']}, seed {r['seed']}")
+        color = run_color(r)
+        ax.plot(*zip(*pts, strict=True), color=color, marker="o", ms=3, ls=line_style(r),
+                mfc="white" if r.get("record") else color, label=f"ours, {run_label(r)}")
         # the lowest and highest episode of each evaluation, where eval.csv has them
         spread = sorted((x, v, lh) for x, (v, _, lh) in r["evals"].items() if lh is not None)
         if spread:
@@ -843,7 +944,8 @@ SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "
 
 
 def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
-    """One panel per training signal (SIGNALS) with every run of a task; False when there is nothing to draw."""
+    """One panel per training signal (SIGNALS) with every run of a task (the first panel's dashed:
+    :func:`line_style`); False when there is nothing to draw."""
     runs = []
     for r in rows:
         train = r["dir"] / "train.csv"
@@ -865,17 +967,23 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
             pts = [(int(float(x["step"])), float(x[key])) for x in log
                    if x.get(key) not in (None, "") and float(x.get("num_updates") or 1) > 0]
             if pts:
-                ax.plot(*zip(*pts, strict=True), color="black" if r["model_size"] == 1 else "tab:red", lw=1,
-                        label=f"model_size={r['model_size']}, seed {r['seed']}")
+                ax.plot(*zip(*pts, strict=True), color=run_color(r), lw=1, ls=line_style(r), label=run_label(r))
         ax.set_title(label, fontsize=9)
         ax.tick_params(labelsize=7)
         if key.endswith("_loss"):
             ax.set_yscale("log")
-    axes.flat[0].legend(fontsize=7)
+    # One legend for the figure, under the panels (solid: entropy=paper; dashed: the first panel's entropy=reference)
+    legend: dict[str, object] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=min(4, len(legend)), fontsize=8,
+                   frameon=False)
     for ax in axes[-1]:
         ax.set_xlabel("environment frames", fontsize=8)
     fig.suptitle(f"{name}: training signals", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07 if legend else 0, 1, 1))
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
@@ -995,16 +1103,18 @@ def main() -> None:
     par.add_argument("--seeds", nargs="+", type=int, default=None,
                      help="default: seed 1, and seed 2 where seed 1 finished short of the pass line")
     par.add_argument("--jobs", type=int, default=1, help="runs at once (one process each; two fit two cores)")
-    par.add_argument("--out", default="benchmarks/results/parity")
+    par.add_argument("--out", default=PARITY_OUT)
     rep = sub.add_parser("report")
-    rep.add_argument("--out", default=None, help="results directory (default: benchmarks/results/parity with "
+    rep.add_argument("--out", default=None, help=f"results directory (default: {PARITY_OUT} with "
                      "--parity, else benchmarks/results/cpu)")
     rep.add_argument("--parity", action="store_true", help="the learning-parity panel: write the results page")
+    rep.add_argument("--reference-term-out", default=REFERENCE_TERM_OUT, help="with --parity: the first panel "
+                     "(entropy=reference), shown after the default one as a record")
     rep.add_argument("--page", default="docs/results.md")
     rep.add_argument("--plots", default="docs/results")
     fil = sub.add_parser("files", help="print the git commands that commit the parity runs' files (logs; "
                          "checkpoint and buffer of runs in progress; final model and buffer of complete ones)")
-    fil.add_argument("--out", default="benchmarks/results/parity")
+    fil.add_argument("--out", default=PARITY_OUT)
     cmp = sub.add_parser("compare", help="two result directories side by side at common frames")
     cmp.add_argument("a")
     cmp.add_argument("b")
@@ -1013,7 +1123,7 @@ def main() -> None:
     args.overrides = overrides
     if args.command == "report":
         if args.out is None:
-            args.out = "benchmarks/results/parity" if args.parity else "benchmarks/results/cpu"
+            args.out = PARITY_OUT if args.parity else "benchmarks/results/cpu"
         if args.parity:
             parity_report(args)
             return

@@ -312,3 +312,83 @@ def test_files_lists_what_carries_each_run_and_leaves_running_ones_alone(learnin
                                                    "buffer/action.bin", "buffer/frames.json", "buffer/store.json")]
     assert any(line.startswith(f"# {busy}: a process is training it") for line in lines)
     assert not any("reacher-easy" in line for line in lines if line.startswith("git"))
+
+
+def _report_args(out: Path, record: Path, page: Path, plots: Path):
+    import argparse
+
+    return argparse.Namespace(out=str(out), reference_term_out=str(record), page=str(page), plots=str(plots),
+                              parity=True, overrides=[])
+
+
+def test_results_page_shows_the_default_panel_then_the_record_panel(learning, tmp_path, monkeypatch):
+    """The default panel (entropy=paper) first, with its runs in progress; then the first panel (entropy=reference),
+    kept as a record, whose runs stopped short are worded as such, never as running or pending."""
+    ref = tmp_path / "reference"
+    _write(ref / "tdmpc2" / "finger-turn-easy.csv", "step,reward,seed\n0,1,1\n100000,482,1\n")  # pass at 434
+    _write(ref / "tdmpc2-pixels" / "finger-spin.csv", "step,reward,seed\n0,1,1\n100000,979,1\n")  # pass at 881
+    for task in ("cup-catch", "cartpole-swingup"):
+        _write(ref / "tdmpc2" / f"{task}.csv", "step,reward,seed\n0,1,1\n100000,900,1\n")  # pass at 810
+    monkeypatch.setattr(learning, "REFERENCE", ref)
+    monkeypatch.setattr(learning, "_pyplot", lambda: None)  # no figures: the tables are what is tested
+    out, record = tmp_path / "paper", tmp_path / "parity"
+    _write(out / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n20000,10000,300,0,900,3\n")
+    _write(out / "cup-catch" / "1" / "1" / "machine.jsonl", '{"cpu": "x", "cores": 2, "isa": ["avx2"]}\n')  # begun
+    _write(record / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n100000,50000,390.7,0,9,10\n")
+    _write(record / "finger-spin-rgb" / "5" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n40202,20101,985,0,9,3\n")
+    _write(record / "finger-spin-rgb" / "5" / "1" / "train.csv", "step,episode_reward,elapsed_time\n40418,191,9000\n")
+    page = tmp_path / "docs" / "results.md"
+    learning.parity_report(_report_args(out, record, page, tmp_path / "docs" / "results"))
+    text = page.read_text()
+    default, record_part = text.split("## The first panel: entropy=reference", 1)
+    record_table = record_part.split("## Findings", 1)[0]
+    assert "| finger-turn-easy | state | 1 | 1 | - | 20,000 | 482 | 434 | running (last evaluation 300 at 20,000 " \
+        "frames) |" in default
+    assert "| cup-catch | state | 1 | 1 | - | 0 | 900 | 810 | running (no evaluation yet) |" in default
+    assert "| finger-turn-easy | state | 1 | 1 | 391 | 100,000 | 482 | 434 | short; seed 2 not run |" in record_table
+    assert "| finger-spin | rgb | 5 | 1 | - | 40,418 | 979 | 881 | stopped at 40,418 frames (not continued; last " \
+        "evaluation 985 at 40,202 frames) |" in record_table
+    assert "| cartpole-swingup | state | 1 | 1 | - | 0 | 900 | 810 | not run |" in record_table
+    rows = [line for line in record_table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert rows and not any(w in line for line in rows for w in ("running", "pending", "not started"))
+    assert "OMP_NUM_THREADS=1 python benchmarks/learning.py parity walker-run:5 --seeds 1\n" in text  # default out
+    assert f"parity finger-turn-easy --seeds 2 --out {record.as_posix()} -- entropy=reference" in text
+    assert f"`{out.as_posix()}/<task>[-rgb]/<model_size>/<seed>/`" in text
+    for word in ("session", "issue"):  # the page is about the software and its measurements
+        assert word not in text.lower()
+
+
+def test_record_panel_command_gives_its_entropy_term_to_tdmpc2_train(learning, monkeypatch, tmp_path):
+    """The printed command for a run of the first panel reaches ``parity`` with its folder and, after ``--``, the
+    entropy term that its ``tdmpc2 train`` command then sets (a fresh run would otherwise take the default)."""
+    import shlex
+    import sys
+
+    from tdmpc2.config import Config, parse_overrides
+
+    got = []
+    monkeypatch.setattr(learning, "parity", got.append)
+    cmd = learning.record_command("finger-turn-easy", 2)
+    monkeypatch.setattr(sys, "argv", shlex.split(cmd)[1:])
+    learning.main()
+    (args,) = got
+    assert (args.runs, args.seeds, args.out, args.overrides) == (["finger-turn-easy"], [2], learning.REFERENCE_TERM_OUT,
+                                                               ["entropy=reference"])
+    train = learning.parity_command("finger-turn-easy", 1, "state", 2, Path(args.out)) + args.overrides
+    assert parse_overrides(train[4:]).entropy == "reference"
+    assert Config().entropy == "paper"  # the default panel's term: its commands give none
+
+
+def test_record_panel_runs_are_drawn_dashed(learning, tmp_path):
+    assert learning.line_style({"model_size": 1, "seed": 1}) == "-"  # the default panel (entropy=paper)
+    assert learning.line_style({"model_size": 1, "seed": 1, "record": True}) == "--"
+    assert "entropy=reference" in learning.run_label({"model_size": 5, "seed": 1, "record": True})
+    assert "entropy=paper" in learning.run_label({"model_size": 5, "seed": 1})
+    _write(tmp_path / "record" / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")
+    _write(tmp_path / "paper" / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")
+    rows = learning.parity_rows(tmp_path / "record", record=True) + learning.parity_rows(tmp_path / "paper")
+    styles = {(r["dir"].parents[2].name, r["task"]): learning.line_style(r) for r in rows if r["evals"]}
+    assert styles == {("record", "cup-catch"): "--", ("paper", "cup-catch"): "-"}
+    pytest.importorskip("matplotlib")
+    drawn = [r for r in rows if r["evals"]]
+    assert learning._plot_parity("cup-catch", "state", drawn, tmp_path / "c.png")
