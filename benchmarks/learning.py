@@ -284,6 +284,7 @@ def files(args: argparse.Namespace) -> None:
     from tdmpc2.runs import RunInUseError, RunLock
 
     out = Path(args.out)
+    listed: list[Path] = []
     for task, model_size, obs in PANEL:
         base = parity_dir(out, task, model_size, obs, 0).parent
         for work in sorted(d for d in base.iterdir() if d.is_dir()) if base.is_dir() else []:
@@ -300,6 +301,29 @@ def files(args: argparse.Namespace) -> None:
                 print("git add -f " + " ".join(map(str, add)))
             for p in drop:
                 print(f"git rm -q --cached --ignore-unmatch {p}")
+            listed += add
+    changed = changed_files(listed)
+    if changed:
+        size = sum(p.stat().st_size for p in changed)
+        print(f"# {len(changed)} of these files are new or changed: {size / 1e6:.1f} MB. Every commit of a changed "
+              "checkpoint or buffer stores the whole file again: commit those once per stretch of training, the "
+              "logs as often as you like")
+
+
+def changed_files(paths: list[Path]) -> list[Path]:
+    """The files among ``paths`` that are new or differ from git's HEAD (all of them outside a git work tree)."""
+    import subprocess
+
+    if not paths:
+        return []
+    try:
+        r = subprocess.run(["git", "status", "--porcelain", "--ignored", "--untracked-files=all", "--",
+                            *map(str, paths)], capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return list(paths)
+    root = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True).stdout.strip()
+    changed = {(Path(root) / line[3:]).resolve() for line in r.stdout.splitlines() if len(line) > 3}
+    return [p for p in paths if p.resolve() in changed]
 
 
 def next_runs(entries: list[tuple[str, int, str]], seeds: list[int] | None, out: Path, busy: set[str], n: int,

@@ -312,6 +312,8 @@ def test_files_lists_what_carries_each_run_and_leaves_running_ones_alone(learnin
                                                    "buffer/action.bin", "buffer/frames.json", "buffer/store.json")]
     assert any(line.startswith(f"# {busy}: a process is training it") for line in lines)
     assert not any("reacher-easy" in line for line in lines if line.startswith("git"))
+    # tmp_path is outside any git work tree: every listed file counts as new (all empty here)
+    assert lines[-1].startswith("# 12 of these files are new or changed: 0.0 MB")
 
 
 def _report_args(out: Path, record: Path, page: Path, plots: Path):
