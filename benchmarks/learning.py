@@ -109,7 +109,7 @@ def machine_facts(work: Path | None = None) -> dict:
     """What a reader needs to compare wall times and numerics: CPU model, cores, vector extensions, torch version,
     date, the CPU default fast path's resolved numerics here (``numerics``: compile, dtype, fused_kernels: they
     follow the CPU, so a run resumed on another machine can change them), and with ``work`` the agent step its
-    checkpoint resumes from (``from_agent_step``, 0 for a fresh start)."""
+    checkpoint resumes from (``from_agent_step``, 0 for a fresh start); ``matmul_gflops``: :func:`matmul_gflops`."""
     import datetime
     import os
     import platform
@@ -133,10 +133,35 @@ def machine_facts(work: Path | None = None) -> dict:
     fast = resolve_fast_path(Config(), torch.device("cpu"))
     facts = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "cpu": model, "cores": os.cpu_count(),
              "isa": isa, "torch": torch.__version__, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
-             "numerics": {"compile": fast.compile, "dtype": fast.dtype, "fused_kernels": fast.fused_kernels}}
+             "numerics": {"compile": fast.compile, "dtype": fast.dtype, "fused_kernels": fast.fused_kernels},
+             "matmul_gflops": matmul_gflops()}
     if work is not None:
         facts["from_agent_step"] = checkpoint_step(work)
     return facts
+
+
+def matmul_gflops(seconds: float = 1.0) -> float:
+    """float32 GFLOP/s of one thread on a (512, 384) x (384, 384) matrix product, the 1M model's typical shape,
+    measured for about ``seconds`` when a run (re)starts. Machines called alike (e.g. "AMD EPYC, 2 cores") differ
+    several-fold in it, as do the same machine's cores when other work shares them (two vCPUs may be one
+    physical core): it explains a run's agent steps/s. Other processes running at the time lower it."""
+    import time
+
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a, b = torch.randn(512, 384), torch.randn(384, 384)
+        for _ in range(3):
+            a @ b
+        n, t0 = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - t0) < seconds:
+            a @ b
+            n += 1
+        return round(2 * 512 * 384 * 384 * n / elapsed / 1e9, 1)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def checkpoint_step(work: Path) -> int:
@@ -592,7 +617,14 @@ def machines_line(rows: list[dict]) -> str:
     """The machines the rows' runs trained on (from their machine.jsonl), for the line under a table."""
     machines = sorted({m["cpu"] + f", {m['cores']} cores" + (f", {'/'.join(m['isa'])}" if m.get("isa") else "")
                        for r in rows for m in r["machines"]})
-    return "; ".join(machines) or "-"
+    speeds = sorted(m["matmul_gflops"] for r in rows for m in r["machines"] if m.get("matmul_gflops"))
+    line = "; ".join(machines) or "-"
+    if speeds:
+        # The same name can hide machines several times apart: the measured rate says which kind a run had.
+        line += (f" (one thread's float32 matrix-product rate at the runs' starts, `matmul_gflops` in "
+                 f"machine.jsonl: {speeds[0]:.0f}" + (f" to {speeds[-1]:.0f}" if speeds[-1] != speeds[0] else "")
+                 + " GFLOP/s)")
+    return line
 
 
 def panel_entry(task: str, model_size: int, obs: str) -> str:

@@ -180,6 +180,7 @@ def test_parity_skips_a_finished_run_and_resumes_the_others(learning, tmp_path, 
     facts = json.loads((tmp_path / "reacher-easy" / "1" / "1" / "machine.jsonl").read_text())
     assert facts["from_agent_step"] == 0  # no checkpoint: a fresh start
     assert facts["numerics"]["dtype"] in ("float32", "bfloat16")
+    assert facts["matmul_gflops"] > 0  # the machine's measured matrix-product rate, to compare wall times
 
 
 def test_run_numerics_names_each_part_of_a_run_continued_elsewhere(learning):
