@@ -129,3 +129,32 @@ def test_keep_run_settings_takes_only_run_defining_keys_not_given():
     old = {k: v for k, v in saved.items() if k != "entropy"}
     assert with_run_settings(parse_overrides(["resume=true"]), old, set())[0].entropy == "reference"
     assert "steps" not in RUN_KEYS and "eval_freq" not in RUN_KEYS and "seed_steps" in RUN_KEYS
+    assert "finetune_set" in RUN_KEYS  # a finetuning run's model has the set's task embedding
+
+
+def test_keep_run_settings_edge_cases():
+    """The mt30 exception to the 19M preset holds for a task set taken from the record; model_size=none sets no
+    preset (the record's architecture is kept); a pixel run recorded before `render` existed keeps the fast
+    rendering it had; a recorded value that no longer validates names the record and how to override it."""
+    from tdmpc2.config import given_keys, with_run_settings
+
+    saved = parse_overrides(["task=mt30", "model_size=19"]).to_dict()
+    args = ["model_size=19", "work_dir=x", "resume=true"]
+    cfg, _ = with_run_settings(parse_overrides(args), saved, given_keys(args))
+    assert (cfg.task, cfg.latent_dim, cfg.batch_size) == ("mt30", 512, 1024)
+
+    saved = parse_overrides(["task=cartpole-swingup", "model_size=1"]).to_dict()
+    args = ["task=cartpole-swingup", "model_size=none", "resume=true"]
+    assert "latent_dim" not in given_keys(args)
+    cfg, _ = with_run_settings(parse_overrides(args), saved, given_keys(args))
+    assert (cfg.mlp_dim, cfg.latent_dim, cfg.num_q) == (384, 128, 2)
+
+    pixels = {k: v for k, v in parse_overrides(["task=cartpole-swingup", "obs=rgb"]).to_dict().items()
+              if k != "render"}
+    assert with_run_settings(parse_overrides(["resume=true"]), pixels, set())[0].render == "fast"
+    state = {k: v for k, v in saved.items() if k != "render"}
+    assert with_run_settings(parse_overrides(["resume=true"]), state, set())[0].render == "reference"
+
+    bad = {**saved, "horizon": 0}
+    with pytest.raises(ConfigError, match=r"run.s own recorded .*horizon=0.*override"):
+        with_run_settings(parse_overrides(["resume=true"]), bad, set())

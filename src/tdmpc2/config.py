@@ -615,19 +615,31 @@ def planning_iterations(cfg: Config, action_dim: int) -> int:
 # keeps its own recorded values of these unless the command line gives them again (with_run_settings), so that a
 # default changed by a later version cannot change a run in the middle. Not among them: steps (a run may be
 # lengthened), the collection layout (num_envs, vector_backend), evaluation, logging, fast paths and run control.
-RUN_KEYS: tuple[str, ...] = tuple(
-    key for key, (group, *_) in KEY_HELP.items()
-    if group in (_ENV, _MODEL, _PLAN, _OPT) and key not in ("steps", "num_envs", "vector_backend")
+RUN_KEYS: tuple[str, ...] = (
+    *(key for key, (group, *_) in KEY_HELP.items()
+      if group in (_ENV, _MODEL, _PLAN, _OPT) and key not in ("steps", "num_envs", "vector_backend")),
+    "finetune_set",  # a finetuning run's model has the set's task embedding and padded action size
 )
-# What a run recorded before a key existed trained with: the default of the version that wrote it.
-RUN_KEY_FORMER_DEFAULTS: dict[str, Any] = {"entropy": "reference"}
+
+
+def _former_default(key: str, saved: dict[str, Any]) -> Any:
+    """What a run recorded before ``key`` existed trained with (the behaviour of the version that wrote it), or
+    None where the key has always been recorded."""
+    if key == "entropy":
+        return "reference"
+    if key == "render":  # pixel frames were rendered without MSAA, shadows and reflections before the key existed
+        return "fast" if saved.get("obs") == "rgb" else "reference"
+    return None
 
 
 def given_keys(args: list[str] | tuple[str, ...]) -> set[str]:
-    """The keys a ``key=value`` command line sets, with the architecture keys that a ``model_size`` preset sets."""
-    keys = {arg.removeprefix("--").removeprefix("+").split("=", 1)[0].strip() for arg in args if "=" in arg}
-    if "model_size" in keys:
-        keys |= {k for preset in MODEL_SIZES.values() for k in preset} | {"latent_dim"}
+    """The keys a ``key=value`` command line sets, with the architecture keys that a ``model_size`` preset sets
+    (``model_size=none`` sets no preset)."""
+    pairs = [arg.removeprefix("--").removeprefix("+").split("=", 1) for arg in args if "=" in arg]
+    keys = {k.strip() for k, _ in pairs}
+    sizes = [v.strip() for k, v in pairs if k.strip() == "model_size"]
+    if sizes and sizes[-1].isdigit() and int(sizes[-1]) in MODEL_SIZES:
+        keys |= set(MODEL_SIZES[int(sizes[-1])])
     return keys
 
 
@@ -635,18 +647,26 @@ def with_run_settings(cfg: Config, saved: dict[str, Any], given: set[str]) -> tu
     """``cfg`` with a run's own recorded values (``saved``: its config.json or checkpoint config) of every
     :data:`RUN_KEYS` key that the command line did not give (``given``, :func:`given_keys`); and ``key=value`` for
     each value so kept that differs from ``cfg``'s. A key recorded before it existed takes the value runs then
-    trained with (:data:`RUN_KEY_FORMER_DEFAULTS`)."""
-    saved = {**RUN_KEY_FORMER_DEFAULTS, **saved}
+    trained with (:func:`_former_default`)."""
     known = {f.name for f in fields(Config)}
     keep: dict[str, Any] = {}
     for key in RUN_KEYS:
-        if key in given or key not in saved or key not in known:
+        if key in given or key not in known:
             continue
-        value, current = saved[key], getattr(cfg, key)
-        if isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
-        if value != current:
+        value = saved[key] if key in saved else _former_default(key, saved)
+        if key not in saved and value is None:
+            continue
+        if value != getattr(cfg, key):
             keep[key] = value
     if not keep:
         return cfg, []
-    return validate(dataclasses.replace(cfg, **keep)), [f"{k}={v}" for k, v in keep.items()]
+    merged = dataclasses.replace(cfg, **keep)
+    if ("task" in keep or "finetune_set" in keep) and "latent_dim" not in keep:
+        # the mt30 exception to the 19M preset, for a task set taken from the record (the preset saw the default)
+        merged = mt30_latent(merged, merged.task if merged.multitask else merged.finetune_set)
+    try:
+        merged = validate(merged)
+    except ConfigError as e:
+        raise ConfigError(f"{e} (with the run's own recorded " + ", ".join(f"{k}={v}" for k, v in keep.items())
+                          + "; give a key on the command line to override its recorded value)") from None
+    return merged, [f"{k}={v}" for k, v in keep.items()]

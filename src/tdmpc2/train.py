@@ -17,20 +17,25 @@ from .trainer import OnlineTrainer
 
 
 def recorded_settings(run_dir: Path) -> dict[str, Any] | None:
-    """The configuration a run in ``run_dir`` recorded (its config.json, else its resume checkpoint's), or None
-    when there is no checkpoint to resume from (the run then starts afresh with the settings given)."""
+    """The configuration a run in ``run_dir`` trained with: its resume checkpoint's (the one that matches the
+    weights to be restored), else its config.json; None when there is no checkpoint to resume from (the run then
+    starts afresh with the settings given) or neither records one."""
     from .checkpoint import checkpoint_exists, load_latest
 
     ckpt = run_dir / "models" / "checkpoint.pt"
     if not checkpoint_exists(ckpt):
         return None
+    saved: Any = None
     try:
-        return json.loads((run_dir / "config.json").read_text())
-    except (OSError, ValueError):
+        saved = load_latest(ckpt)[0].get("config")
+    except Exception:  # the trainer says what is wrong with the checkpoint when it resumes
+        pass
+    if not isinstance(saved, dict) or not saved:
         try:
-            return load_latest(ckpt)[0].get("config") or {}
-        except Exception:  # the trainer says what is wrong with the checkpoint when it resumes
+            saved = json.loads((run_dir / "config.json").read_text())
+        except (OSError, ValueError):
             return None
+    return saved if isinstance(saved, dict) and saved else None
 
 
 def keep_run_settings(cfg: Config, given: set[str]) -> Config:

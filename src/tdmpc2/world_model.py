@@ -196,9 +196,10 @@ class WorldModel(nn.Module):
 
         Returns:
             action (..., A) in (-1, 1) and a dict with ``mean`` (tanh'd), ``log_std``, ``entropy`` (..., 1) and
-            ``scaled_entropy`` (..., 1), the term of the policy loss: by default (``entropy=reference``)
-            -A_active * pre-squash log-prob; ``squashed``: the squashed policy's entropy estimate -log pi(a|z);
-            ``paper``: the paper-era formula.
+            ``scaled_entropy`` (..., 1), the term of the policy loss: by default (``entropy=paper``) the
+            paper-era formula, -(A_active * (Gaussian log-prob per dim) - tanh correction); ``reference``: the current
+            reference code's -A_active * pre-squash log-prob; ``squashed``: the squashed policy's entropy estimate
+            -log pi(a|z).
         """
         out: torch.Tensor = self.pi_net(self._with_task(z, task))
         mean, raw = out.chunk(2, dim=-1)
@@ -219,7 +220,7 @@ class WorldModel(nn.Module):
         mean, action, log_prob = tmath.squash(mean, action, log_prob)
         mode = self.cfg.entropy  # a config choice, fixed at trace time (no branching on tensor values)
         if mode == "reference":
-            # Reference quirk kept by default (spec §2.3, §8.3): the entropy term is -A * (pre-squash log-prob);
+            # The current reference code's term (spec §2.3, §8.3): -A * (pre-squash log-prob);
             # the tanh correction cancels out of scaled_entropy up to the factor L / (L + 1e-8).
             scaled_entropy = -log_prob * (scaled_log_prob / (log_prob + 1e-8))
         elif mode == "squashed":
