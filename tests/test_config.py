@@ -130,6 +130,7 @@ def test_keep_run_settings_takes_only_run_defining_keys_not_given():
     assert with_run_settings(parse_overrides(["resume=true"]), old, set())[0].entropy == "reference"
     assert "steps" not in RUN_KEYS and "eval_freq" not in RUN_KEYS and "seed_steps" in RUN_KEYS
     assert "finetune_set" in RUN_KEYS  # a finetuning run's model has the set's task embedding
+    assert set(RUN_KEYS) <= {f.name for f in __import__("dataclasses").fields(Config)}
 
 
 def test_keep_run_settings_edge_cases():

@@ -610,7 +610,6 @@ def planning_iterations(cfg: Config, action_dim: int) -> int:
     return cfg.iterations + 2 * int(action_dim >= 20)
 
 
-
 # Keys that define what a run learns (its task and environment, model, planning and optimization): a resumed run
 # keeps its own recorded values of these unless the command line gives them again (with_run_settings), so that a
 # default changed by a later version cannot change a run in the middle. Not among them: steps (a run may be
@@ -648,15 +647,12 @@ def with_run_settings(cfg: Config, saved: dict[str, Any], given: set[str]) -> tu
     :data:`RUN_KEYS` key that the command line did not give (``given``, :func:`given_keys`); and ``key=value`` for
     each value so kept that differs from ``cfg``'s. A key recorded before it existed takes the value runs then
     trained with (:func:`_former_default`)."""
-    known = {f.name for f in fields(Config)}
     keep: dict[str, Any] = {}
-    for key in RUN_KEYS:
-        if key in given or key not in known:
+    for key in RUN_KEYS:  # every one a Config field (KEY_HELP covers them all: tests/test_cli.py)
+        if key in given:
             continue
         value = saved[key] if key in saved else _former_default(key, saved)
-        if key not in saved and value is None:
-            continue
-        if value != getattr(cfg, key):
+        if (key in saved or value is not None) and value != getattr(cfg, key):
             keep[key] = value
     if not keep:
         return cfg, []
