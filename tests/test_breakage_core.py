@@ -110,11 +110,11 @@ def test_task_embedding_lookups_are_renormalised_to_norm_one():
 
 
 # -- Q ensemble dropout -----------------------------------------------------------------------------------------
-def test_q_dropout_is_active_in_training_only():
-    """The online Qs in train mode: the same input gives different logits on two calls (dropout masks); in eval
-    mode, and for the target Qs in either mode, identical ones. 2 members x 64 rows x 32 units with p = 0.01:
-    the chance that no unit is dropped is 0.99^4096 < 1e-17."""
-    cfg = parse_overrides(tiny_overrides(num_q=2))
+def test_q_dropout_reference_is_active_in_training_only():
+    """q_dropout=reference: the online Qs in train mode give different logits on two calls with the same input
+    (dropout masks); in eval mode, and for the target Qs in either mode, identical ones. 2 members x 64 rows x 32
+    units with p = 0.01: the chance that no unit is dropped is 0.99^4096 < 1e-17."""
+    cfg = parse_overrides(tiny_overrides(num_q=2, q_dropout="reference"))
     assert cfg.dropout == 0.01
     model = WorldModel(cfg, (5,), 1)
     for layer in model.Qs.layers:
@@ -132,6 +132,35 @@ def test_q_dropout_is_active_in_training_only():
     # rows hit by a dropped unit differ; most rows do not (each of 32 units dropped with p = 0.01)
     changed = (q1 != q2).any(-1).float().mean().item()
     assert 0.05 < changed < 0.6
+
+
+def test_q_dropout_paper_is_active_in_every_q_evaluation():
+    """The default q_dropout=paper (the paper-era code): the online and the target Qs draw dropout masks in train
+    and in eval mode (TD targets and planning), with the same rate as in the losses; the rest of the model still
+    follows train()/eval(). Same odds as above."""
+    cfg = parse_overrides(tiny_overrides(num_q=2))
+    assert cfg.q_dropout == "paper"
+    model = WorldModel(cfg, (5,), 1)
+    for layer in model.Qs.layers:
+        torch.nn.init.normal_(layer.weight, std=0.5)
+    model.target_Qs.load_state_dict(model.Qs.state_dict())
+    z, a = torch.randn(64, cfg.latent_dim), torch.rand(64, 1)
+    rates = []
+    with torch.no_grad():
+        for mode in (True, False):
+            model.train(mode)
+            assert model.training is mode and model.dynamics.training is mode
+            for target in (False, True):
+                q1, q2 = model.q_logits(z, a, target=target), model.q_logits(z, a, target=target)
+                assert not torch.equal(q1, q2), (mode, target)
+                rates.append((q1 != q2).any(-1).float().mean().item())
+        # the same function as with dropout switched off, up to the masks: the mean over many draws converges to it
+        model.Qs.train(False)
+        off = model.q_logits(z, a)
+        model.eval()
+        mean = torch.stack([model.q_logits(z, a) for _ in range(400)]).mean(0)
+    assert all(0.05 < r < 0.6 for r in rates), rates
+    assert (mean - off).abs().mean() < 0.1 * (off - off.mean(-1, keepdim=True)).abs().mean()
 
 
 # -- TD target --------------------------------------------------------------------------------------------------

@@ -15,6 +15,8 @@ def test_defaults_are_the_papers():
     assert (c.min_std, c.max_std, c.temperature, c.entropy_coef) == (0.05, 2, 0.5, 1e-4)
     # the paper-era code's entropy term, which made the published curves (spec §2.3)
     assert c.entropy == "paper"
+    # Q dropout in every Q evaluation (TD targets and planning too), as in the paper-era code (spec §2.1)
+    assert c.q_dropout == "paper"
 
 
 def test_reference_command_line():
@@ -110,7 +112,7 @@ def test_mt30_19m_latent_size_applies_when_finetuning_from_mt30(tmp_path):
 def test_keep_run_settings_takes_only_run_defining_keys_not_given():
     """A resumed run's recorded learning settings win over this version's defaults, unless the command line gives
     them; what only steers the run (steps, evaluation, logging, fast paths) always comes from the command line.
-    A run recorded before the entropy key existed trained with the reference term."""
+    A run recorded before the entropy (q_dropout) key existed trained with the reference term (dropout)."""
     from tdmpc2.config import RUN_KEYS, given_keys, with_run_settings
 
     saved = {**parse_overrides(["task=cartpole-swingup", "model_size=1", "entropy=reference", "horizon=5",
@@ -126,8 +128,9 @@ def test_keep_run_settings_takes_only_run_defining_keys_not_given():
     assert (cfg.entropy, cfg.model_size, cfg.latent_dim, cfg.horizon) == ("squashed", 5, 512, 5)
     assert kept == ["horizon=5"]
     # recorded before the key existed
-    old = {k: v for k, v in saved.items() if k != "entropy"}
-    assert with_run_settings(parse_overrides(["resume=true"]), old, set())[0].entropy == "reference"
+    old = {k: v for k, v in saved.items() if k not in ("entropy", "q_dropout")}
+    cfg = with_run_settings(parse_overrides(["resume=true"]), old, set())[0]
+    assert (cfg.entropy, cfg.q_dropout) == ("reference", "reference")
     assert "steps" not in RUN_KEYS and "eval_freq" not in RUN_KEYS and "seed_steps" in RUN_KEYS
     assert "finetune_set" in RUN_KEYS  # a finetuning run's model has the set's task embedding
     assert set(RUN_KEYS) <= {f.name for f in __import__("dataclasses").fields(Config)}

@@ -19,6 +19,8 @@ SPEC = EnvSpec(task="cartpole-swingup", domain="dmcontrol", obs_shape=(5,), acti
 
 
 def agents(**extra):
+    # q_dropout=reference: no dropout masks in eval-mode Q evaluations, whose draws the two precisions would not share
+    extra.setdefault("q_dropout", "reference")
     torch.manual_seed(0)
     ref = TDMPC2(parse_overrides(tiny_overrides(**extra)), SPEC)
     fast = TDMPC2(parse_overrides(tiny_overrides(dtype="bfloat16", **extra)), SPEC)

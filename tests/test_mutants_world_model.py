@@ -16,6 +16,9 @@ from .conftest import tiny_overrides
 
 
 def model(num_q=2, obs=5, act=2, action_dims=None, episodic=False, **extra):
+    # q_dropout=reference: Q evaluations in eval mode are deterministic, so values can be compared across calls
+    # (the default draws dropout masks in every Q evaluation: tests/test_breakage_core.py)
+    extra.setdefault("q_dropout", "reference")
     cfg = parse_overrides(tiny_overrides(num_q=num_q, **extra))
     torch.manual_seed(0)
     m = WorldModel(cfg, (obs,), act, action_dims=action_dims, episodic=episodic).eval()
@@ -166,17 +169,20 @@ def test_layer_check_names_the_layer_and_both_types():
     assert str(e.value) == f"layer 0 is a {type(m.reward[0]).__name__}, expected a Embedding"
 
 
-def test_flags_target_mode_and_the_unsaved_bins():
-    """A fresh model: the flags as given, target Qs in eval mode (no dropout: two calls agree) although the model
-    itself starts in training mode, and the bins are not part of the state dict (they follow from the config)."""
-    cfg = parse_overrides(tiny_overrides(dropout=0.5))
+@pytest.mark.parametrize("q_dropout", ["reference", "paper"])
+def test_flags_target_mode_and_the_unsaved_bins(q_dropout):
+    """A fresh model: the flags as given, the model itself in training mode, target Qs in eval mode (no dropout: two
+    calls agree) with q_dropout=reference and in training mode (dropout in TD targets) with q_dropout=paper; the
+    bins are not part of the state dict (they follow from the config)."""
+    cfg = parse_overrides(tiny_overrides(dropout=0.5, q_dropout=q_dropout))
     m = WorldModel(cfg, (5,), 2, episodic=True)
-    assert m.episodic is True and m.training and not m.target_Qs.training
+    assert m.episodic is True and m.training and m.target_Qs.training is (q_dropout == "paper")
     assert model(2).episodic is False
     z, a = torch.rand(4, cfg.latent_dim), torch.rand(4, 2)
     nn.init.normal_(m.target_Qs.layers[-1].weight, std=0.5)
     with torch.no_grad():
-        assert torch.equal(m.q_logits(z, a, target=True), m.q_logits(z, a, target=True))
+        same = torch.equal(m.q_logits(z, a, target=True), m.q_logits(z, a, target=True))
+    assert same is (q_dropout == "reference")
     assert "bins" not in m.state_dict() and m.bins.shape == (cfg.num_bins,)
 
 

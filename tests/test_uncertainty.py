@@ -88,7 +88,8 @@ def test_estimate_value_subtracts_undiscounted_penalty_at_every_step():
     """On a real (random) world model: V_c = V_0 - sum_{h<H} u(z_h, a_h) - u(z_H, pi(z_H)) (the appendix's
     Eq. appendix-mppi-uncertainty), with the members' Qs evaluated one by one here."""
     torch.manual_seed(0)
-    cfg = parse_overrides(tiny_overrides(num_q=5, horizon=3))
+    # q_dropout=reference: deterministic Q evaluations in eval mode, so the members can be evaluated again here
+    cfg = parse_overrides(tiny_overrides(num_q=5, horizon=3, q_dropout="reference"))
     model = randomize_qs(WorldModel(cfg, (5,), 2).eval())
     mppi, c, H, N, S = MPPI(cfg, 2), 0.05, 3, 2, 6
     z = model.encode(torch.randn(N, 5)).unsqueeze(1).expand(N, S, -1)

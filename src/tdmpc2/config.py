@@ -164,6 +164,13 @@ class Config:
     task_dim: int = 96
     num_q: int = 5
     dropout: float = 0.01
+    # ours: where the Q-functions' dropout is active. "paper" (the default): in every Q evaluation, the TD targets'
+    # target network and planning included. This is the paper-era code's behaviour (first commit b67b21c, spec
+    # §2.1: its functorch ensemble sat outside the module tree, so train()/eval() never reached its Dropout layers)
+    # and the paper's description (1% dropout after the first linear layer of each Q-function, no exception).
+    # "reference": the current reference code's, active in the value and policy losses only. We follow the spec
+    # here, where it and the current reference code differ: it describes what produced the published results.
+    q_dropout: str = "paper"
     simnorm_dim: int = 8
 
     # logging
@@ -263,6 +270,7 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "buffer_sampling": ("trajectory", "window"),
     "vector_backend": ("sync", "async"),
     "entropy": ("paper", "reference", "squashed"),
+    "q_dropout": ("paper", "reference"),
     "nonfinite": ("error", "skip_episode"),
 }
 
@@ -323,6 +331,8 @@ KEY_HELP: dict[str, tuple[str, ...]] = {
                          "else 64; a set:... is not mt80: 96 at sizes 1/317, else 64)"),
     "num_q": (_MODEL, "Q-functions in the ensemble, at least 2 (targets use the minimum of two random ones)"),
     "dropout": (_MODEL, "dropout in the Q-functions' first layer"),
+    "q_dropout": (_MODEL, "where Q dropout is active: paper (every Q evaluation, TD targets and planning included, "
+                          "as in the paper-era code), reference (the value and policy losses only)"),
     "simnorm_dim": (_MODEL, "SimNorm group size of the latent state"),
     "num_bins": (_MODEL, "bins of the two-hot reward and value regression (at least 2)"),
     "vmin": (_MODEL, "lowest bin of the two-hot regression (symlog space)"),
@@ -624,7 +634,7 @@ RUN_KEYS: tuple[str, ...] = (
 def _former_default(key: str, saved: dict[str, Any]) -> Any:
     """What a run recorded before ``key`` existed trained with (the behaviour of the version that wrote it), or
     None where the key has always been recorded."""
-    if key == "entropy":
+    if key in ("entropy", "q_dropout"):
         return "reference"
     if key == "render":  # pixel frames were rendered without MSAA, shadows and reflections before the key existed
         return "fast" if saved.get("obs") == "rgb" else "reference"

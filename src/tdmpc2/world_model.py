@@ -93,13 +93,18 @@ class WorldModel(nn.Module):
         nn.init.zeros_(_layer(self.reward, -1, nn.Linear).weight)
         nn.init.zeros_(_layer(self.Qs.layers, -1, EnsembleLinear).weight)
         self.target_Qs = copy.deepcopy(self.Qs).requires_grad_(False)
-        self.target_Qs.train(False)
+        self.q_dropout_always = cfg.q_dropout == "paper"
+        self.train(self.training)
         self.register_buffer("bins", tmath.bin_values(cfg.num_bins, cfg.vmin, cfg.vmax), persistent=False)
 
     # -- bookkeeping -----------------------------------------------------------------------------------------
     def train(self, mode: bool = True) -> WorldModel:
         super().train(mode)
-        self.target_Qs.train(False)  # target Qs never use dropout (spec §2.1, "Dropout status")
+        # Where the Q ensembles draw dropout masks (cfg.q_dropout, spec §2.1 "Dropout status"): "paper", in every
+        # evaluation (TD targets and planning too, as in the paper-era code); "reference", the online Qs in train
+        # mode only (the value and policy losses) and the target Qs never.
+        self.Qs.train(mode or self.q_dropout_always)
+        self.target_Qs.train(self.q_dropout_always)
         return self
 
     def param_groups(self, lr: float, enc_lr_scale: float) -> list[dict[str, Any]]:
