@@ -30,6 +30,12 @@ initial state. A planner that rates its plan at least as high as the prior's, wh
 carried out, yet whose episode returns far less than the prior's, defers: executing only the first action and
 replanning does not move the system the way the plan said. DMControl tasks (their physics state is saved and
 restored).
+
+``--dropout`` instead measures how much the Q-functions' dropout masks move their values at the states of the last
+``--episodes`` stored episodes (``q_dropout=paper`` draws masks in TD targets and planning too; ``reference`` only
+in the losses): per ensemble member, the std of the decoded Q over 16 mask draws, against mean |Q| (the target
+network at the prior's actions, as in a TD target) and against the spread of Q between 64 uniformly random actions
+at a state (the online network, as in planning, whose elites are ranked by it).
 """
 
 from __future__ import annotations
@@ -103,6 +109,7 @@ def diagnose(run: Path, checkpoint: Path | None = None, episodes: int = 20) -> l
 
     agent, _ = load_agent(run, checkpoint)
     model = agent.model
+    model.Qs.train(False)  # one deterministic value per row, also for q_dropout=paper (masks in every evaluation)
     if not isinstance(agent.discount, float):
         raise SystemExit(f"{run} is a multitask run: diagnose reads single-task runs")
     gamma = agent.discount
@@ -249,6 +256,43 @@ def summary(rows: list[dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def dropout_noise(run: Path, checkpoint: Path | None = None, episodes: int = 20, draws: int = 16,
+                  actions: int = 64) -> dict[str, float]:
+    """The measurements of ``--dropout`` (module docstring); Q values in the run's reward units."""
+    import torch
+
+    from tdmpc2 import math as tmath
+
+    agent, cfg = load_agent(run, checkpoint)
+    model = agent.model
+    fields, eps, frames = stored(run)
+    z = torch.cat([model.encode(episode_obs(fields, start, n, frames)) for _, start, n in eps[-episodes:]])
+    every = torch.arange(cfg.num_q)
+
+    def decoded(net: torch.nn.Module, target: bool, zz: torch.Tensor, aa: torch.Tensor, masks: bool) -> torch.Tensor:
+        net.train(masks)  # the switch for this measurement only; a model's own setting is cfg.q_dropout
+        return tmath.two_hot_inv(model.q_logits(zz, aa, target=target, members=every), model.bins)  # (Q, ..., 1)
+
+    torch.manual_seed(0)
+    with torch.no_grad():
+        a_pi, _ = model.pi(z)
+        t_off = decoded(model.target_Qs, True, z, a_pi, False)
+        t_on = torch.stack([decoded(model.target_Qs, True, z, a_pi, True) for _ in range(draws)])
+        zs = z[:: max(1, len(z) // 200)]  # up to 200 states for the action sweep
+        zz = zs.unsqueeze(1).expand(-1, actions, -1)
+        aa = torch.rand(len(zs), actions, agent.spec.action_dim) * 2 - 1
+        p_off = decoded(model.Qs, False, zz, aa, False)  # (Q, S, actions, 1)
+        p_on = torch.stack([decoded(model.Qs, False, zz, aa, True) for _ in range(draws)])
+    return {
+        "states": float(len(z)),
+        "target_mean_abs_q": float(t_off.abs().mean()),
+        "target_mask_std": float(t_on.std(0).mean()),
+        "target_mask_mean_shift": float((t_on.mean(0) - t_off).mean()),
+        "planning_action_spread": float(p_off.std(2).mean()),
+        "planning_mask_std": float(p_on.std(0).mean()),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run", type=Path, help="the run folder (work_dir)")
@@ -259,7 +303,17 @@ def main() -> None:
                    "prior's on one evaluation episode reset with this seed (see the module docstring)")
     p.add_argument("--every", type=int, default=25, help="--planning: agent steps between comparisons")
     p.add_argument("--handover", type=int, default=60, help="--planning: agent steps of each real return")
+    p.add_argument("--dropout", action="store_true", help="measure how much Q dropout masks move Q values (see "
+                   "the module docstring)")
     args = p.parse_args()
+    if args.dropout:
+        res = dropout_noise(args.run, args.checkpoint, args.episodes)
+        print(json.dumps(res))
+        print(f"target Q: mean |Q| {res['target_mean_abs_q']:.1f}, mask std {res['target_mask_std']:.2f} "
+              f"({res['target_mask_std'] / res['target_mean_abs_q']:.2%}); planning: spread between random actions "
+              f"{res['planning_action_spread']:.2f}, mask std {res['planning_mask_std']:.2f} "
+              f"({res['planning_mask_std'] / res['planning_action_spread']:.0%} of it)")
+        return
     if args.planning is not None:
         print(planning_summary(planning(args.run, args.planning, args.checkpoint, args.every, args.handover)))
         return

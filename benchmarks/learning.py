@@ -22,6 +22,7 @@ import csv
 import itertools
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 from tdmpc2.stop import run_in_turn
 
@@ -74,10 +75,68 @@ PANEL = [
     ("reacher-easy", 5, "state"),
 ]
 PARITY_FRAMES = 100_000
-# The panel under the default configuration (entropy=paper). The first panel, run while the default entropy term
-# was the current reference code's, stays where it ran, as a record: its runs keep entropy=reference when resumed.
-PARITY_OUT = "benchmarks/results/parity-entropy-paper"
-REFERENCE_TERM_OUT = "benchmarks/results/parity"
+# The panel under the default configuration (entropy=paper, q_dropout=paper: the paper-era code's behaviour in both).
+PARITY_OUT = "benchmarks/results/parity-paper-era"
+
+
+class Panel(NamedTuple):
+    """One run of the parity panel under one configuration: the default one, or a record of a former default,
+    kept where it ran and not continued (its runs keep their recorded settings when resumed).
+
+    ``out``: its folder; ``label``: its settings in short (legends, headings); ``settings``: the ``key=value`` its
+    command lines give after ``--`` (none for the default panel: the defaults); ``what``: what differs, in plain
+    words; ``name``: how the page calls it; ``ls``, ``marker``, ``style``: how its runs are drawn, and those
+    words; ``record``: a record panel (its rows say where a run stopped rather than that it is running)."""
+
+    out: str
+    label: str
+    settings: tuple[str, ...]
+    what: str
+    name: str
+    ls: str
+    marker: str
+    style: str
+    record: bool = True
+
+    @property
+    def heading(self) -> str:
+        return f"The {self.name}: {self.label}"
+
+    @property
+    def anchor(self) -> str:
+        return anchor(self.heading)
+
+    @property
+    def code(self) -> str:
+        """Its settings as the page writes them: ``label`` with each ``key=value`` as code."""
+        return ", ".join(f"`{s.strip()}`" for s in self.label.split(","))
+
+
+DEFAULT_PANEL = Panel(
+    PARITY_OUT, "entropy=paper, q_dropout=paper", (),
+    "the paper-era code's entropy term in the policy loss, and Q dropout in every Q evaluation, the TD targets and "
+    "planning included", "default panel", "-", "o", "solid lines, filled circles", record=False)
+# The record panels, latest first: each ran under a former default and stays where it ran.
+RECORD_PANELS = [
+    Panel("benchmarks/results/parity-entropy-paper", "entropy=paper, q_dropout=reference",
+          ("entropy=paper", "q_dropout=reference"),
+          "the paper-era code's entropy term, but Q dropout only in the value and policy losses (the current "
+          "reference code's), not in the TD targets or planning", "second panel", "-.", "s",
+          "dash-dotted lines, open squares"),
+    Panel("benchmarks/results/parity", "entropy=reference, q_dropout=reference",
+          ("entropy=reference", "q_dropout=reference"),
+          "the current reference code's entropy term and its Q dropout (in the value and policy losses only)",
+          "first panel", "--", "^", "dashed lines, open triangles"),
+]
+
+
+def anchor(heading: str) -> str:
+    """The link target GitHub gives a markdown heading: lower case, spaces to hyphens, other punctuation dropped."""
+    import re
+
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
 PARITY_PROTOCOL = ["eval_freq=5000", "eval_episodes=3", "final_eval_episodes=10", "checkpoint_freq=2500"]
 
 
@@ -521,12 +580,14 @@ def published_at(task: str, obs: str, frames: int = PARITY_FRAMES) -> list[float
     return [interp(c, frames) for _, c in sorted(read_curve(path, metric_for(task)).items())]
 
 
-def parity_rows(out: Path, record: bool = False) -> list[dict]:
+def parity_rows(out: Path, panel: Panel | None = None) -> list[dict]:
     """One row per panel run directory found under ``out`` (plus a pending row for panel entries not started).
-    ``record``: ``out`` holds the first panel (entropy=reference), kept as a record and not continued: its rows say
-    so (:func:`result_cell`) and its runs are drawn dashed (:func:`line_style`)."""
+    ``panel``: the configuration ``out`` holds (default: :data:`DEFAULT_PANEL`); the rows of a record panel, kept
+    and not continued, say so (:func:`result_cell`), and each panel's runs are drawn in its style
+    (:func:`line_style`)."""
     import json
 
+    panel = panel or DEFAULT_PANEL
     rows = []
     for task, model_size, obs in PANEL:
         metric = metric_for(task)
@@ -562,7 +623,8 @@ def parity_rows(out: Path, record: bool = False) -> list[dict]:
                          "frames": frames, "published": published, "elapsed": elapsed,
                          "speed": run_speed(run_dir), "machines": machines,
                          # started: evaluated, or begun (a start writes machine.jsonl before the first evaluation)
-                         "started": bool(evals or machines), "record": record, "seeds": seeds or [1]})
+                         "started": bool(evals or machines), "panel": panel, "record": panel.record,
+                         "seeds": seeds or [1]})
         status = verdict(task, ours, published) if published else "n/a"
         for r in rows:
             if (r["task"], r["model_size"], r["obs"]) == (task, model_size, obs):
@@ -621,9 +683,9 @@ def machines_line(rows: list[dict]) -> str:
     line = "; ".join(machines) or "-"
     if speeds:
         # The same name can hide machines several times apart: the measured rate says which kind a run had.
+        low, high = f"{speeds[0]:.0f}", f"{speeds[-1]:.0f}"
         line += (f" (one thread's float32 matrix-product rate at the runs' starts, `matmul_gflops` in "
-                 f"machine.jsonl: {speeds[0]:.0f}" + (f" to {speeds[-1]:.0f}" if speeds[-1] != speeds[0] else "")
-                 + " GFLOP/s)")
+                 f"machine.jsonl: {low}" + (f" to {high}" if high != low else "") + " GFLOP/s)")
     return line
 
 
@@ -632,57 +694,161 @@ def panel_entry(task: str, model_size: int, obs: str) -> str:
     return task if (model_size, obs) == (1, "state") else f"{task}:{model_size}" + (":rgb" if obs == "rgb" else "")
 
 
-def record_command(entry: str, seed: int, record_out: str = REFERENCE_TERM_OUT) -> str:
-    """The command that continues (or, for a seed not run, starts) a run of the record panel: its folder, and the
-    entropy term it ran with given explicitly; a resumed run would keep its recorded term anyway (a resumed run
-    keeps its recorded learning settings), a fresh one would otherwise take the default."""
-    return f"python benchmarks/learning.py parity {entry} --seeds {seed} --out {record_out} -- entropy=reference"
+def record_command(entry: str, seed: int, panel: Panel | None = None, out: str | Path | None = None) -> str:
+    """The command that continues (or, for a seed not run, starts) a run of a record panel (default: the first,
+    the last of :data:`RECORD_PANELS`): its folder (``out``, default the panel's), and the settings it ran with
+    given explicitly after ``--``; a resumed run would keep its recorded settings anyway, a fresh one would
+    otherwise take the defaults."""
+    panel = panel or RECORD_PANELS[-1]
+    folder = Path(out or panel.out).as_posix()
+    return f"python benchmarks/learning.py parity {entry} --seeds {seed} --out {folder} -- " + " ".join(panel.settings)
+
+
+def record_commands(rows: list[dict], panel: Panel, out: str | Path | None = None) -> list[str]:
+    """The commands that would carry a record panel's rows (:func:`parity_rows`) on: one per run stopped short of
+    the panel's frames, and one per seed 2 that the pass rule calls for (seed 1 finished short) and that was not
+    run."""
+    commands = []
+    for r in rows:
+        entry = panel_entry(r["task"], r["model_size"], r["obs"])
+        if r["started"] and r["final"] is None:
+            commands.append(record_command(entry, r["seed"], panel, out))
+        elif r["verdict"] == "pending" and r["final"] is not None and 2 not in r["seeds"]:
+            commands.append(record_command(entry, 2, panel, out))
+    return list(dict.fromkeys(commands))
+
+
+def record_section(panel: Panel, out: Path, rows: list[dict]) -> str:
+    """The results page's section of one record panel: what differs, its table, machines and commands."""
+    about = RECORD_ABOUT.get(panel.name, "")
+    commands = record_commands(rows, panel, out)
+    generic = (f"python benchmarks/learning.py parity <task>[:<model_size>[:<obs>]] --seeds <seed> --out "
+               f"{out.as_posix()} -- {' '.join(panel.settings)}")
+    return RECORD_SECTION.format(
+        heading=panel.heading, code=panel.code, what=panel.what, about=f"\n\n{about}" if about else "",
+        out=out.as_posix(), table="\n".join(parity_table(rows)) if rows else "(no runs found)",
+        machines=machines_line(rows),
+        commands="\n".join(commands) if commands else generic,
+        which=("Its runs are not continued; these commands would carry them on with its settings (the runs stopped "
+               "short of 100k frames, and the seeds 2 that the pass rule calls for)" if commands else
+               "The command of one of its runs, with its settings"))
+
+
+def panel_list(panels: list[Panel]) -> str:
+    """The page's list of the panels' configurations, with a link to each record panel's section."""
+    items = []
+    for p in panels:
+        name = f"[the {p.name}](#{p.anchor})" if p.record else f"the {p.name}"
+        kind = ", a record" if p.record else ", the table below"
+        items.append(f"- {name} ({p.code}{kind}): {p.what}")
+    return ";\n".join(items) + "."
+
+
+def wrap_long(text: str, width: int = 116) -> str:
+    """Markdown ``text`` with each prose paragraph or list item that has a line over 120 characters (where
+    generated text went in) filled to ``width``; tables, headings, images and code blocks as they are."""
+    import re
+    import textwrap
+
+    out: list[str] = []
+    block: list[str] = []
+
+    def flush() -> None:
+        if block and max(map(len, block)) > 120 and not block[0].startswith(("|", "#", "![")):
+            item = block[0].startswith("- ")
+            # a link's text stays on one line
+            joined = re.sub(r"\[([^\]]*)\]\(", lambda m: "[" + m.group(1).replace(" ", "\0") + "](",
+                            " ".join(line.strip() for line in block))
+            out.append(textwrap.fill(joined, width, break_long_words=False, break_on_hyphens=False,
+                                     subsequent_indent="  " if item else "").replace("\0", " "))
+        else:
+            out.extend(block)
+        block.clear()
+
+    fenced = False
+    for line in text.split("\n"):
+        if line.startswith("```"):
+            flush()
+            fenced = not fenced
+            out.append(line)
+        elif fenced:
+            out.append(line)
+        elif not line.strip():
+            flush()
+            out.append(line)
+        else:
+            if line.startswith("- "):
+                flush()
+            block.append(line)
+    flush()
+    return "\n".join(out)
 
 
 def parity_report(args: argparse.Namespace) -> None:
-    """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``)."""
+    """Write the results page (``--page``, default docs/results.md) and one plot per task (``--plots``): the
+    default panel (``--out``), then each record panel of :data:`RECORD_PANELS` (folders: ``--record-outs``, in
+    that order)."""
     out, page, plots = Path(args.out), Path(args.page), Path(args.plots)
     rows = parity_rows(out)
-    # The first panel (entropy=reference), after the default one: its table, and its runs dashed in the figures.
-    record_out = getattr(args, "reference_term_out", None)
-    record_out = Path(record_out) if record_out and Path(record_out).resolve() != out.resolve() else None
-    record_rows = parity_rows(record_out, record=True) if record_out is not None and record_out.is_dir() else []
+    folders = getattr(args, "record_outs", None) or [p.out for p in RECORD_PANELS]
+    if len(folders) != len(RECORD_PANELS):
+        raise SystemExit(f"--record-outs: {len(RECORD_PANELS)} folders, one per record panel in the order "
+                         + ", ".join(f"{p.name} ({p.label})" for p in RECORD_PANELS))
+    # Each record panel after the default one: its table, and its runs in its style in the figures.
+    records: list[tuple[Panel, Path, list[dict]]] = []
+    for panel, folder in zip(RECORD_PANELS, map(Path, folders), strict=True):
+        if folder.resolve() == out.resolve():
+            continue
+        records.append((panel, folder, parity_rows(folder, panel) if folder.is_dir() else []))
+    every = rows + [r for _, _, panel_rows in records for r in panel_rows]
     plots.mkdir(parents=True, exist_ok=True)
     rel = lambda path: Path(__import__("os").path.relpath(path, page.parent)).as_posix()
-    table, record_table = parity_table(rows), parity_table(record_rows)
+    table = parity_table(rows)
     figures, signals = [], []
     for task, obs in dict.fromkeys((t, o) for t, _, o in PANEL):
         name = task + ("-rgb" if obs == "rgb" else "")
         path = plots / f"{name}.png"
-        ran = [r for r in rows + record_rows if (r["task"], r["obs"]) == (task, obs) and r["evals"]]
+        ran = [r for r in every if (r["task"], r["obs"]) == (task, obs) and r["evals"]]
         if _plot_parity(task, obs, ran, path):
             figures.append(f"![{name}]({rel(path)})")
         if _plot_signals(name, ran, plots / f"{name}-signals.png"):
             signals.append(f"![{name} training signals]({rel(plots / f'{name}-signals.png')})")
     commands = [f"OMP_NUM_THREADS=1 python benchmarks/learning.py parity {panel_entry(*e)} --seeds 1" for e in PANEL]
     example = " ".join(["tdmpc2", *parity_command("cartpole-swingup", 1, "state", 1, out)[3:]])
-    shown_record = (record_out or Path(REFERENCE_TERM_OUT)).as_posix()
-    text = PAGE.format(table="\n".join(table), figures="\n\n".join(figures) or "(no runs yet)",
-                       signals="\n\n".join(signals) or "(no runs yet)", machines=machines_line(rows),
-                       record_table="\n".join(record_table) if record_rows else "(no runs found)",
-                       record_machines=machines_line(record_rows), record_out=shown_record,
-                       record_command=record_command("finger-turn-easy", 2, shown_record),
-                       out=out.as_posix(), commands="\n".join(commands), example=example,
-                       protocol=" ".join(PARITY_PROTOCOL))
+    panels = [DEFAULT_PANEL, *RECORD_PANELS]
+    shown = {p.name: Path(f).as_posix() for p, f in zip(RECORD_PANELS, folders, strict=True)}
+    first, second = (next(p for p in RECORD_PANELS if p.name == n) for n in ("first panel", "second panel"))
+    text = PAGE.format(
+        table="\n".join(table), figures="\n\n".join(figures) or "(no runs yet)",
+        signals="\n\n".join(signals) or "(no runs yet)", machines=machines_line(rows),
+        panels=panel_list(panels), default_code=DEFAULT_PANEL.code,
+        styles="; ".join(f"{p.style}: the {p.name}" for p in panels),
+        line_styles="; ".join(f"{p.style.split(' lines')[0]}: the {p.name}" for p in panels),
+        records="\n".join(record_section(p, f, r) for p, f, r in records),
+        first_out=shown[first.name], first_settings=" ".join(first.settings), first_anchor=first.anchor,
+        second_out=shown[second.name], second_settings=" ".join(second.settings), second_anchor=second.anchor,
+        record_command=record_command("finger-turn-easy", 2, first, shown[first.name]),
+        out=out.as_posix(), commands="\n".join(commands), example=example, protocol=" ".join(PARITY_PROTOCOL))
     page.parent.mkdir(parents=True, exist_ok=True)
-    page.write_text(text)
+    page.write_text(wrap_long(text))
     print("\n".join(table))
-    if record_rows:
-        print(f"\nthe first panel (entropy=reference, {shown_record}):")
-        print("\n".join(record_table))
+    for panel, folder, panel_rows in records:
+        if panel_rows:
+            print(f"\nthe {panel.name} ({panel.label}, {folder.as_posix()}):")
+            print("\n".join(parity_table(panel_rows)))
 
 
 PAGE = """# Learning results
 
-TD-MPC2 trained with this package's defaults (the paper's hyperparameters, with the policy loss's entropy term of
-the paper-era code, `entropy=paper`; on a CPU the default fast numerics) against the published TD-MPC2 curves
-(`step` = environment frames, action repeat 2). An earlier run of the same panel with the former default entropy
-term, `entropy=reference`, is kept as a record below ([The first panel](#the-first-panel-entropyreference)).
+TD-MPC2 trained with this package's defaults (the paper's hyperparameters, with the paper-era code's behaviour
+where the current reference code differs: the policy loss's entropy term, `entropy=paper`, and the Q-functions'
+dropout in every Q evaluation, the TD targets and planning included, `q_dropout=paper`; on a CPU the default fast
+numerics) against the published TD-MPC2 curves (`step` = environment frames, action repeat 2). The same panel
+has run under three configurations, which differ in those two settings:
+
+{panels}
+
+The record panels ran under former defaults; they stay where they ran, and their runs are not continued.
 A run **passes** at 100k frames when its return is at least 0.9 x the lowest published seed (Meta-World: a success
 rate of at least 0.8); where seed 1 fails, seed 2 is run and the task passes if the mean of seeds 1 and 2 does.
 
@@ -699,16 +865,18 @@ still in progress shows the frames it has reached and its wall time so far. A ru
 fast path used in each part of a run (compile with float32, or with bfloat16 autocast where the CPU has bf16
 instructions: the default follows the CPU), from the run's `machine.jsonl`.
 
+The default panel ({default_code}):
+
 {table}
 
 Machines: {machines}.
 
 ## Curves
 
-Ours (black: model_size=1; red: model_size=5; solid: this panel, `entropy=paper`; dashed, with open markers: the
-first panel, `entropy=reference`) over the published TD-MPC2 seeds (blue; pixels: the published pixel runs) and,
-where published, SAC (green) and DreamerV3 (purple). The published curves have points every 100k frames.
-Vertical bars on our curves span the lowest to the highest episode return of an evaluation (where logged).
+Ours (black: model_size=1; red: model_size=5; {styles}) over the published TD-MPC2 seeds (blue; pixels: the
+published pixel runs) and, where published, SAC (green) and DreamerV3 (purple). The published curves have points
+every 100k frames. Vertical bars on our curves span the lowest to the highest episode return of an evaluation
+(where logged).
 
 {figures}
 
@@ -722,9 +890,8 @@ its mean log_std (at most `log_std_max` = 2) and the share of its sampled action
 the planner's final std at the first step (between `min_std` = 0.05 and `max_std` = 2; the scale of the
 exploration noise) and the share of its final elites' score held by the policy prior's 24 trajectories (the
 chance that the executed action is one of theirs). The first point after the 2,500 seed steps averages the
-2,500 pretraining updates. Solid lines are this panel's runs (`entropy=paper`), dashed ones the first panel's
-(`entropy=reference`), so the prior's log_std and its share of actions at the bounds can be compared between the
-two terms.
+2,500 pretraining updates. The line style tells the panel ({line_styles}), so the prior's log_std and its share
+of actions at the bounds can be compared between the configurations.
 
 {signals}
 
@@ -737,28 +904,11 @@ reached the rewarded states yet look different there. With `--planning SEED` it 
 sequence: the model's value of each and what each really returns when carried out and then handed to the prior
 (on a copy of the simulator state), with the episode's return with planning and with the prior alone.
 
-## The first panel: entropy=reference
-
-The panel was first run with the former default entropy term, `entropy=reference`: the current reference code's,
-`-A x` the pre-squash Gaussian log-prob, in which the tanh correction cancels. Under it the policy prior's mean
-log_std sat near its maximum of 2 in most runs: over their last ten training episodes it was 1.5 to 2.0, with 87%
-to 99% of the sampled actions within 1% of the bounds, in six of the nine runs that log it (cup-catch, finger-spin
-and the pixel run: -1.8 to -0.3, with 34% to 55%; the dashed lines of the training signals above). mw-drawer-open
-stayed at success 0.00 up to 100k frames (Findings). The default is now `entropy=paper`, the term of the
-paper-era code (the reference implementation's first commit, b67b21c, from which the published curves date: the
-same `-A x` pre-squash log-prob plus the tanh correction at weight 1), and the panel above is run with it.
-
-The first panel's runs stay where they ran, as a record (same protocol and pass rule), and are not continued:
-where a seed 1 finished short of its pass line its seed 2 was not run, and the pixel run stopped before 100k
-frames. Their folders: `{record_out}/<task>[-rgb]/<model_size>/<seed>/`.
-
-{record_table}
-
-Machines: {record_machines}.
-
+{records}
 ## Findings
 
-The findings below are about the first panel's runs (`entropy=reference`, in `{record_out}/`).
+The findings below are about the first panel's runs (`entropy=reference`, `q_dropout=reference`, in
+`{first_out}/`).
 
 **reacher-easy, seed 1 (674 at 100k frames): planning loses to the policy prior on this model.** On the same 10
 initial states as its 100k-frame evaluation (`seed=339331735`, the seed that evaluation used), the finished model
@@ -845,8 +995,8 @@ mean whose standard deviation is about 158 at a success rate of one half, so the
 third of a standard deviation below the published mean, and the ten initial states drawn decide much of it: on the
 ten of the 100k-frame evaluation the finished model's policy prior alone scores 290.1 (3 of 10), on 50 other initial
 states 477.0, so these ten were harder than most, and planning did better than the prior on them (390.7). Seed 2
-would decide the task by the two-seed rule; the first panel has no seed 2 (the panel above runs the task again with
-`entropy=paper`).
+would decide the task by the two-seed rule; the first panel has no seed 2 (the default panel runs the task again,
+with `entropy=paper` and `q_dropout=paper`).
 
 ```bash
 tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models/final.pt eval_episodes=10 \\
@@ -871,11 +1021,11 @@ What differs from the published runs is the policy prior. With the former defaul
 (`entropy=reference`, the current reference code's, in which the tanh correction cancels) the prior's log_std
 climbs to its maximum (1.9 of 2 from 20k frames on) and about 95% of its sampled actions lie within 1% of the
 bounds: a nearly random bang-bang policy, and its samples are what the TD targets and the planner's 24 proposals
-use. The same seed with the paper-era code's term (`entropy=paper`, now the default, that of the code the
-published curves date from; the same first 1,000 random agent steps) keeps log_std near -0.3 with a third of the
-actions at the bounds, and learns the task (per entropy term: evaluation success over 3 episodes and its return;
-the training episodes of the 10k frames before each point that succeed, and their mean return; the prior's mean
-log_std and its share of actions at the bounds):
+use. The same seed with the paper-era code's term (`entropy=paper`, now the default entropy term, that of the
+code the published curves date from; the same Q dropout, `q_dropout=reference`, and the same first 1,000 random
+agent steps) keeps log_std near -0.3 with a third of the actions at the bounds, and learns the task (per entropy
+term: evaluation success over 3 episodes and its return; the training episodes of the 10k frames before each point
+that succeed, and their mean return; the prior's mean log_std and its share of actions at the bounds):
 
 | frames | reference | its training | log_std, at bounds | paper | its training | log_std, at bounds |
 |---|---|---|---|---|---|---|
@@ -885,21 +1035,24 @@ log_std and its share of actions at the bounds):
 | 30,000 | 0.00 (1019) | 7 of 50, 947 | 1.93, 95% | 0.67 (1519) | 22 of 50, 1449 | -0.35, 34% |
 
 The `entropy=reference` run stays at 0.00 at every later point, 0.00 over 10 episodes at 100k frames. The
-`entropy=paper` run was trained in `benchmarks/results/entropy-paper/mw-drawer-open/1/`; this panel's
-mw-drawer-open seed 1 continues it from its checkpoint at 30k frames to 100k
-(`{out}/mw-drawer-open/1/1`), and its table row and curve above carry it on. The commands of both
-(the first continues the default panel's run where it stopped; the second is the first panel's run, complete, so
-the runner skips it: with another `--out` it trains afresh with the same term):
+`entropy=paper` run was trained in `benchmarks/results/entropy-paper/mw-drawer-open/1/`; the second panel's
+mw-drawer-open seed 1 (`{second_out}/mw-drawer-open/1/1`) continued it from its checkpoint at 30k frames, and its
+table row and curve show it from there ([the second panel](#{second_anchor})). The default panel runs the same seed
+afresh with both of the paper-era code's behaviours, `entropy=paper` and `q_dropout=paper`
+(`{out}/mw-drawer-open/1/1`). The commands of the three (the first starts or continues the default panel's run;
+the second continues the second panel's run where it stopped; the third is the first panel's run, complete, so the
+runner skips it: with another `--out` it trains afresh with the same settings):
 
 ```bash
-python benchmarks/learning.py parity mw-drawer-open --seeds 1       # entropy=paper (the default)
-python benchmarks/learning.py parity mw-drawer-open --seeds 1 --out {record_out} -- entropy=reference
+python benchmarks/learning.py parity mw-drawer-open --seeds 1       # the defaults: entropy=paper q_dropout=paper
+python benchmarks/learning.py parity mw-drawer-open --seeds 1 --out {second_out} -- {second_settings}
+python benchmarks/learning.py parity mw-drawer-open --seeds 1 --out {first_out} -- {first_settings}
 python benchmarks/diagnose.py benchmarks/results/parity/mw-drawer-open/1/1 --episodes 30
 ```
 
 ## Reproduce
 
-The whole panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
+The whole default panel, two runs at a time (one process and one thread each; runs in progress first, seed 2 added
 where seed 1 finishes short of its pass line, finished runs skipped, each run's output in its folder's
 `train.log`):
 
@@ -927,9 +1080,10 @@ Each is `tdmpc2 train` with the panel's protocol ({protocol}), e.g.
 {example}
 ```
 
-The first panel's runs take `--out {record_out}` (and `files --out {record_out}`).
-A resumed run keeps the learning settings it recorded, `entropy=reference` among them, whatever the default; a run
-that starts there afresh (a seed not run yet) takes the default unless the term is given after `--`, which the
+A record panel's runs take its folder as `--out` (as does `files --out`) and its settings after `--`, as in the
+commands of its section. A resumed run keeps the learning settings it recorded, `entropy` and `q_dropout` among
+them, whatever the defaults (a run recorded before `q_dropout` existed keeps `q_dropout=reference`); a run that
+starts there afresh (a seed not run yet) takes the defaults unless the settings are given after `--`, which the
 runner passes on to `tdmpc2 train` (harmless for a resumed run), e.g.
 
 ```bash
@@ -937,27 +1091,78 @@ runner passes on to `tdmpc2 train` (harmless for a resumed run), e.g.
 ```
 """
 
+# One record panel's section of the results page (:func:`record_section`).
+RECORD_SECTION = """## {heading}
+
+This panel ran with {code}: {what}.{about}
+
+Its runs' folders: `{out}/<task>[-rgb]/<model_size>/<seed>/`.
+
+{table}
+
+Machines: {machines}.
+
+{which}; a resumed run keeps the settings it recorded anyway, one that starts afresh takes those given after `--`:
+
+```bash
+{commands}
+```
+"""
+
+# What each record panel's section says beyond its settings, by panel name.
+RECORD_ABOUT = {
+    "second panel": """It ran after the first panel, once `entropy=paper` was the default and before `q_dropout` was a
+setting: its runs computed the TD targets and the planner's Q values without dropout, as the current reference code
+does. The paper-era code (the reference implementation's first commit, b67b21c, from which the published curves date)
+drew dropout masks in every Q evaluation, the TD targets and planning included, as the default panel does. Only
+mw-drawer-open (continued from the `entropy=paper` run of the [Findings](#findings) at 30k frames) and
+finger-turn-easy ran, seed 1 each; both stopped before 100k frames and stay there, as a record (same protocol and pass
+rule), not continued.""",
+    "first panel": """It was the panel's first run, with the former default entropy term: the current reference
+code's, `-A x` the pre-squash Gaussian log-prob, in which the tanh correction cancels. Its Q dropout is the current
+reference code's too, as in every run recorded before the `q_dropout` setting existed. Under that entropy term
+the policy prior's mean log_std sat near its maximum of 2 in most runs: over their last ten training episodes it
+was 1.5 to 2.0, with 87% to 99% of the sampled actions within 1% of the bounds, in six of the nine runs that log it
+(cup-catch, finger-spin and the pixel run: -1.8 to -0.3, with 34% to 55%; the dashed lines of the training signals
+above). mw-drawer-open stayed at success 0.00 up to 100k frames ([Findings](#findings)). The default entropy term
+is now `entropy=paper`, the term of the paper-era code (the reference implementation's first commit, b67b21c, from
+which the published curves date: the same `-A x` pre-squash log-prob plus the tanh correction at weight 1): the
+second panel ran with it, and the default panel runs with it and the paper-era code's Q dropout.
+
+The first panel's runs stay where they ran, as a record (same protocol and pass rule), and are not continued:
+where a seed 1 finished short of its pass line its seed 2 was not run, and the pixel run stopped before 100k
+frames.""",
+}
+
+
+def row_panel(r: dict) -> Panel:
+    """The panel of a run row (:func:`parity_rows`); the default panel where the row does not say."""
+    return r.get("panel") or DEFAULT_PANEL
+
 
 def line_style(r: dict) -> str:
-    """How a run row (:func:`parity_rows`) is drawn: solid for the default panel (entropy=paper), dashed for the
-    first panel's runs (``record``: entropy=reference)."""
-    return "--" if r.get("record") else "-"
+    """How a run row (:func:`parity_rows`) is drawn: its panel's line style (solid for the default panel)."""
+    return row_panel(r).ls
+
+
+def run_marker(r: dict) -> str:
+    """Its panel's marker: filled for the default panel, open for a record panel (:func:`_plot_parity`)."""
+    return row_panel(r).marker
 
 
 def run_color(r: dict) -> str:
-    """The colour of a run's line: black for model_size=1, red for model_size=5 (either panel)."""
+    """The colour of a run's line: black for model_size=1, red for model_size=5 (every panel)."""
     return "black" if r["model_size"] == 1 else "tab:red"
 
 
 def run_label(r: dict) -> str:
-    """A run's legend entry, naming its panel's entropy term (the line style says the same: :func:`line_style`)."""
-    term = "entropy=reference (first panel)" if r.get("record") else "entropy=paper"
-    return f"{term}, model_size={r['model_size']}, seed {r['seed']}"
+    """A run's legend entry, naming its panel's settings (its line style and marker say the same)."""
+    return f"{row_panel(r).label}, model_size={r['model_size']}, seed {r['seed']}"
 
 
 def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
-    """Our runs of one task (every model size and seed; the first panel's dashed: :func:`line_style`) over the
-    published curves up to 200k frames."""
+    """Our runs of one task (every panel, model size and seed; each panel in its style: :func:`line_style`,
+    :func:`run_marker`) over the published curves up to 200k frames."""
     plt = _pyplot()
     if plt is None:
         return False
@@ -976,8 +1181,8 @@ def _plot_parity(task: str, obs: str, rows: list[dict], path: Path) -> bool:
     for r in rows:
         pts = sorted((x, v) for x, (v, _, _) in r["evals"].items())
         color = run_color(r)
-        ax.plot(*zip(*pts, strict=True), color=color, marker="o", ms=3, ls=line_style(r),
-                mfc="white" if r.get("record") else color, label=f"ours, {run_label(r)}")
+        ax.plot(*zip(*pts, strict=True), color=color, marker=run_marker(r), ms=3.5, ls=line_style(r),
+                mfc="white" if row_panel(r).record else color, label=f"ours, {run_label(r)}")
         # the lowest and highest episode of each evaluation, where eval.csv has them
         spread = sorted((x, v, lh) for x, (v, _, lh) in r["evals"].items() if lh is not None)
         if spread:
@@ -1000,7 +1205,7 @@ SIGNALS = (("episode_reward", "training episode return"), ("consistency_loss", "
 
 
 def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
-    """One panel per training signal (SIGNALS) with every run of a task (the first panel's dashed:
+    """One panel per training signal (SIGNALS) with every run of a task (each panel's in its line style:
     :func:`line_style`); False when there is nothing to draw."""
     runs = []
     for r in rows:
@@ -1028,7 +1233,7 @@ def _plot_signals(name: str, rows: list[dict], path: Path) -> bool:
         ax.tick_params(labelsize=7)
         if key.endswith("_loss"):
             ax.set_yscale("log")
-    # One legend for the figure, under the panels (solid: entropy=paper; dashed: the first panel's entropy=reference)
+    # One legend for the figure, under the panels (the line style tells the configuration: solid the default)
     legend: dict[str, object] = {}
     for ax in axes.flat:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
@@ -1164,8 +1369,10 @@ def main() -> None:
     rep.add_argument("--out", default=None, help=f"results directory (default: {PARITY_OUT} with "
                      "--parity, else benchmarks/results/cpu)")
     rep.add_argument("--parity", action="store_true", help="the learning-parity panel: write the results page")
-    rep.add_argument("--reference-term-out", default=REFERENCE_TERM_OUT, help="with --parity: the first panel "
-                     "(entropy=reference), shown after the default one as a record")
+    rep.add_argument("--record-outs", nargs="+", default=[p.out for p in RECORD_PANELS], metavar="DIR",
+                     help="with --parity: the record panels' folders, shown after the default one, one per record "
+                     "panel in this order: " + "; ".join(f"the {p.name} ({p.label}, default {p.out})"
+                                                        for p in RECORD_PANELS))
     rep.add_argument("--page", default="docs/results.md")
     rep.add_argument("--plots", default="docs/results")
     fil = sub.add_parser("files", help="print the git commands that commit the parity runs' files (logs; "

@@ -162,3 +162,13 @@ def test_keep_run_settings_edge_cases():
     bad = {**saved, "horizon": 0}
     with pytest.raises(ConfigError, match=r"run.s own recorded .*horizon=0.*override"):
         with_run_settings(parse_overrides(["resume=true"]), bad, set())
+
+
+def test_from_saved_gives_keys_recorded_before_they_existed_their_former_value():
+    """A checkpoint or config.json written before a key existed is read with the value runs then trained with, so
+    that evaluating or exporting it plans as it did; a full record reads back as it was."""
+    old = Config.from_saved({"task": "cartpole-swingup", "obs": "rgb", "latent_dim": 512, "gone_key": 3})
+    assert (old.entropy, old.q_dropout, old.render, old.task) == ("reference", "reference", "fast", "cartpole-swingup")
+    assert Config.from_saved({"task": "cartpole-swingup"}).render == "reference"
+    full = parse_overrides(["task=cartpole-swingup", "model_size=1"])
+    assert Config.from_saved(full.to_dict()) == full

@@ -214,6 +214,44 @@ def test_diagnose_reads_a_runs_buffer_against_its_model_without_writing(online_r
     assert [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files] == before
 
 
+def test_diagnose_dropout_measures_mask_noise_without_writing(online_run):
+    """benchmarks/diagnose.py --dropout: the masks' spread of Q is finite and positive wherever Q is not constant, it
+    vanishes with the rate set to 0 (the same numbers then come from every draw), and the run folder is left as it
+    was."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose", Path(__file__).parents[1] / "benchmarks" / "diagnose.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    files = sorted(p for p in online_run.rglob("*") if p.is_file())
+    before = [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files]
+    real_load = diag.load_agent
+
+    def loaded(run, checkpoint, rate=None):
+        """The run's agent with non-zero Q output layers (a short run's may still be near their zero init)."""
+        agent, cfg = real_load(run, checkpoint)
+        torch.manual_seed(0)
+        torch.nn.init.normal_(agent.model.Qs.layers[-1].weight, std=0.5)
+        agent.model.target_Qs.load_state_dict(agent.model.Qs.state_dict())
+        if rate is not None:
+            for net in (agent.model.Qs, agent.model.target_Qs):
+                net.layers[0].dropout = rate
+        return agent, cfg
+
+    diag.load_agent = loaded
+    res = diag.dropout_noise(online_run, draws=4, actions=8)
+    assert res["states"] == 1002 and all(np.isfinite(v) for v in res.values())
+    assert res["target_mask_std"] > 0 and res["planning_mask_std"] > 0 and res["planning_action_spread"] > 0
+
+    def no_dropout(run, checkpoint):
+        return loaded(run, checkpoint, rate=0.0)
+
+    diag.load_agent = no_dropout
+    off = diag.dropout_noise(online_run, draws=4, actions=8)
+    assert off["target_mask_std"] == 0 and off["planning_mask_std"] == 0 and off["target_mask_mean_shift"] == 0
+    assert [(p, p.stat().st_mtime_ns, p.stat().st_size) for p in files] == before
+
+
 def _stopped_run(tmp_path: Path) -> Path:
     """A cartpole-swingup run folder as a stop and resume leave it: its buffer holds a whole episode (500 steps),
     the 120 steps of the one the stop cut short (not terminated), then another whole one."""

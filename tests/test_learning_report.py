@@ -317,81 +317,170 @@ def test_files_lists_what_carries_each_run_and_leaves_running_ones_alone(learnin
     assert lines[-1].startswith("# 12 of these files are new or changed: 0.0 MB")
 
 
-def _report_args(out: Path, record: Path, page: Path, plots: Path):
+def _report_args(out: Path, records: list[Path], page: Path, plots: Path):
     import argparse
 
-    return argparse.Namespace(out=str(out), reference_term_out=str(record), page=str(page), plots=str(plots),
+    return argparse.Namespace(out=str(out), record_outs=[str(r) for r in records], page=str(page), plots=str(plots),
                               parity=True, overrides=[])
 
 
-def test_results_page_shows_the_default_panel_then_the_record_panel(learning, tmp_path, monkeypatch):
-    """The default panel (entropy=paper) first, with its runs in progress; then the first panel (entropy=reference),
-    kept as a record, whose runs stopped short are worded as such, never as running or pending."""
+def test_record_panels_are_the_two_former_defaults_latest_first(learning):
+    """The default panel (both paper-era behaviours) and two record panels, each with its folder, its settings
+    given on its command lines, and a style of its own in every figure."""
+    from tdmpc2.config import Config
+
+    assert learning.PARITY_OUT == learning.DEFAULT_PANEL.out == "benchmarks/results/parity-paper-era"
+    assert (Config().entropy, Config().q_dropout) == ("paper", "paper")  # the default panel gives no settings
+    assert learning.DEFAULT_PANEL.settings == () and not learning.DEFAULT_PANEL.record
+    second, first = learning.RECORD_PANELS
+    assert (second.out, second.settings) == ("benchmarks/results/parity-entropy-paper",
+                                             ("entropy=paper", "q_dropout=reference"))
+    assert (first.out, first.settings) == ("benchmarks/results/parity", ("entropy=reference", "q_dropout=reference"))
+    assert second.label == "entropy=paper, q_dropout=reference" and second.record and first.record
+    panels = [learning.DEFAULT_PANEL, second, first]
+    assert len({(p.ls, p.marker) for p in panels}) == len({p.ls for p in panels}) == 3 and panels[0].ls == "-"
+    assert first.anchor == "the-first-panel-entropyreference-q_dropoutreference"
+    assert second.anchor == "the-second-panel-entropypaper-q_dropoutreference"
+
+
+def test_results_page_shows_the_default_panel_then_each_record_panel(learning, tmp_path, monkeypatch):
+    """The default panel (entropy=paper, q_dropout=paper) first, with its runs in progress; then each record panel
+    in its own section, with its table, machines and commands (its settings after ``--``); their runs stopped short
+    are worded as such, never as running or pending."""
+    import re
+
     ref = tmp_path / "reference"
     _write(ref / "tdmpc2" / "finger-turn-easy.csv", "step,reward,seed\n0,1,1\n100000,482,1\n")  # pass at 434
     _write(ref / "tdmpc2-pixels" / "finger-spin.csv", "step,reward,seed\n0,1,1\n100000,979,1\n")  # pass at 881
+    _write(ref / "tdmpc2" / "mw-drawer-open.csv", "step,success,seed\n0,0,1\n100000,1,1\n")  # pass at 0.8
     for task in ("cup-catch", "cartpole-swingup"):
         _write(ref / "tdmpc2" / f"{task}.csv", "step,reward,seed\n0,1,1\n100000,900,1\n")  # pass at 810
     monkeypatch.setattr(learning, "REFERENCE", ref)
     monkeypatch.setattr(learning, "_pyplot", lambda: None)  # no figures: the tables are what is tested
-    out, record = tmp_path / "paper", tmp_path / "parity"
+    out, second, first = tmp_path / "paper-era", tmp_path / "entropy-paper", tmp_path / "parity"
     _write(out / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n20000,10000,300,0,900,3\n")
     _write(out / "cup-catch" / "1" / "1" / "machine.jsonl", '{"cpu": "x", "cores": 2, "isa": ["avx2"]}\n')  # begun
-    _write(record / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n100000,50000,390.7,0,9,10\n")
-    _write(record / "finger-spin-rgb" / "5" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n40202,20101,985,0,9,3\n")
-    _write(record / "finger-spin-rgb" / "5" / "1" / "train.csv", "step,episode_reward,elapsed_time\n40418,191,9000\n")
+    # the second panel: two runs stopped short of 100k frames
+    _write(second / "mw-drawer-open" / "1" / "1" / "eval.csv", HEADER + "0,0,235,0,10,3\n40000,20000,1668,0.33,9,3\n")
+    _write(second / "mw-drawer-open" / "1" / "1" / "train.csv", "step,episode_reward,elapsed_time\n41402,1700,9500\n")
+    _write(second / "mw-drawer-open" / "1" / "1" / "machine.jsonl", '{"cpu": "y", "cores": 2, "isa": ["avx2"]}\n')
+    _write(second / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,47,0,10,3\n10000,5000,333,0,99,3\n")
+    # the first panel
+    _write(first / "finger-turn-easy" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n100000,50000,390.7,0,9,10\n")
+    _write(first / "finger-spin-rgb" / "5" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n40202,20101,985,0,9,3\n")
+    _write(first / "finger-spin-rgb" / "5" / "1" / "train.csv", "step,episode_reward,elapsed_time\n40418,191,9000\n")
     page = tmp_path / "docs" / "results.md"
-    learning.parity_report(_report_args(out, record, page, tmp_path / "docs" / "results"))
+    learning.parity_report(_report_args(out, [second, first], page, tmp_path / "docs" / "results"))
     text = page.read_text()
-    default, record_part = text.split("## The first panel: entropy=reference", 1)
-    record_table = record_part.split("## Findings", 1)[0]
+    p2, p1 = learning.RECORD_PANELS
+    default, rest = text.split(f"## {p2.heading}\n", 1)
+    second_part, rest = rest.split(f"## {p1.heading}\n", 1)
+    first_part = rest.split("## Findings", 1)[0]
     assert "| finger-turn-easy | state | 1 | 1 | - | 20,000 | 482 | 434 | running (last evaluation 300 at 20,000 " \
         "frames) |" in default
     assert "| cup-catch | state | 1 | 1 | - | 0 | 900 | 810 | running (no evaluation yet) |" in default
-    assert "| finger-turn-easy | state | 1 | 1 | 391 | 100,000 | 482 | 434 | short; seed 2 not run |" in record_table
+    assert "Machines: x, 2 cores, avx2." in default
+    assert "| mw-drawer-open | state | 1 | 1 | - | 41,402 | 1.00 | 0.80 | stopped at 41,402 frames (not continued; " \
+        "last evaluation 0.33 at 40,000 frames) |" in second_part
+    assert "| finger-turn-easy | state | 1 | 1 | - | 10,000 | 482 | 434 | stopped at 10,000 frames" in second_part
+    assert "| cartpole-swingup | state | 1 | 1 | - | 0 | 900 | 810 | not run |" in second_part
+    assert "Machines: y, 2 cores, avx2." in second_part and "Machines: -." in first_part
+    assert "| finger-turn-easy | state | 1 | 1 | 391 | 100,000 | 482 | 434 | short; seed 2 not run |" in first_part
     assert "| finger-spin | rgb | 5 | 1 | - | 40,418 | 979 | 881 | stopped at 40,418 frames (not continued; last " \
-        "evaluation 985 at 40,202 frames) |" in record_table
-    assert "| cartpole-swingup | state | 1 | 1 | - | 0 | 900 | 810 | not run |" in record_table
-    rows = [line for line in record_table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert rows and not any(w in line for line in rows for w in ("running", "pending", "not started"))
+        "evaluation 985 at 40,202 frames) |" in first_part
+    for part in (second_part, first_part):
+        rows = [line for line in part.splitlines() if line.startswith("| ") and "---" not in line][1:]
+        assert rows and not any(w in line for line in rows for w in ("running", "pending", "not started"))
+    # each record panel's commands: its folder, and its settings after --
+    for part, folder, settings, runs in (
+            (second_part, second, "entropy=paper q_dropout=reference",
+             ["finger-turn-easy --seeds 1", "mw-drawer-open --seeds 1"]),  # in the panel's order
+            (first_part, first, "entropy=reference q_dropout=reference",
+             ["finger-turn-easy --seeds 2", "finger-spin:5:rgb --seeds 1"])):
+        commands = [line for line in part.splitlines() if line.startswith("python benchmarks/learning.py parity")]
+        assert commands == [f"python benchmarks/learning.py parity {run} --out {folder.as_posix()} -- {settings}"
+                            for run in runs]
+        assert f"`{folder.as_posix()}/<task>[-rgb]/<model_size>/<seed>/`" in part
     assert "OMP_NUM_THREADS=1 python benchmarks/learning.py parity walker-run:5 --seeds 1\n" in text  # default out
-    assert f"parity finger-turn-easy --seeds 2 --out {record.as_posix()} -- entropy=reference" in text
     assert f"`{out.as_posix()}/<task>[-rgb]/<model_size>/<seed>/`" in text
+    assert f"--out {second.as_posix()} -- entropy=paper q_dropout=reference" in text.split("## Findings")[1]
+    # every link within the page leads to one of its headings
+    anchors = {learning.anchor(h) for h in re.findall(r"^#+ (.+)$", text, flags=re.M)}
+    links = set(re.findall(r"\]\(#([^)]+)\)", text))
+    assert {"findings", p1.anchor, p2.anchor} <= links <= anchors
     for word in ("session", "issue"):  # the page is about the software and its measurements
         assert word not in text.lower()
 
 
-def test_record_panel_command_gives_its_entropy_term_to_tdmpc2_train(learning, monkeypatch, tmp_path):
-    """The printed command for a run of the first panel reaches ``parity`` with its folder and, after ``--``, the
-    entropy term that its ``tdmpc2 train`` command then sets (a fresh run would otherwise take the default)."""
+def test_results_page_without_record_folders(learning, tmp_path, monkeypatch):
+    """A record panel whose folder is missing gets its section with no rows; a wrong number of folders is refused."""
+    monkeypatch.setattr(learning, "_pyplot", lambda: None)
+    page = tmp_path / "results.md"
+    learning.parity_report(_report_args(tmp_path / "a", [tmp_path / "b", tmp_path / "c"], page, tmp_path / "p"))
+    text = page.read_text()
+    assert text.count("(no runs found)") == 2
+    assert "parity <task>[:<model_size>[:<obs>]] --seeds <seed> --out " + (tmp_path / "c").as_posix() in text
+    with pytest.raises(SystemExit, match="--record-outs: 2 folders"):
+        learning.parity_report(_report_args(tmp_path / "a", [tmp_path / "b"], page, tmp_path / "p"))
+
+
+@pytest.mark.parametrize("which", [0, 1])
+def test_record_panel_command_gives_its_settings_to_tdmpc2_train(learning, monkeypatch, which):
+    """The printed command for a run of a record panel reaches ``parity`` with its folder and, after ``--``, the
+    settings that its ``tdmpc2 train`` command then sets (a fresh run would otherwise take the defaults)."""
     import shlex
     import sys
 
-    from tdmpc2.config import Config, parse_overrides
+    from tdmpc2.config import parse_overrides
 
+    panel = learning.RECORD_PANELS[which]
     got = []
     monkeypatch.setattr(learning, "parity", got.append)
-    cmd = learning.record_command("finger-turn-easy", 2)
+    cmd = learning.record_command("finger-turn-easy", 2, panel)
     monkeypatch.setattr(sys, "argv", shlex.split(cmd)[1:])
     learning.main()
     (args,) = got
-    assert (args.runs, args.seeds, args.out, args.overrides) == (["finger-turn-easy"], [2], learning.REFERENCE_TERM_OUT,
-                                                               ["entropy=reference"])
+    assert (args.runs, args.seeds, args.out, args.overrides) == (["finger-turn-easy"], [2], panel.out,
+                                                               list(panel.settings))
     train = learning.parity_command("finger-turn-easy", 1, "state", 2, Path(args.out)) + args.overrides
-    assert parse_overrides(train[4:]).entropy == "reference"
-    assert Config().entropy == "paper"  # the default panel's term: its commands give none
+    cfg = parse_overrides(train[4:])
+    assert [f"entropy={cfg.entropy}", f"q_dropout={cfg.q_dropout}"] == list(panel.settings)
+    first = learning.RECORD_PANELS[-1]  # the default of record_command: the first panel
+    assert learning.record_command("cup-catch", 1) == learning.record_command("cup-catch", 1, first)
 
 
-def test_record_panel_runs_are_drawn_dashed(learning, tmp_path):
-    assert learning.line_style({"model_size": 1, "seed": 1}) == "-"  # the default panel (entropy=paper)
-    assert learning.line_style({"model_size": 1, "seed": 1, "record": True}) == "--"
-    assert "entropy=reference" in learning.run_label({"model_size": 5, "seed": 1, "record": True})
-    assert "entropy=paper" in learning.run_label({"model_size": 5, "seed": 1})
-    _write(tmp_path / "record" / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")
-    _write(tmp_path / "paper" / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")
-    rows = learning.parity_rows(tmp_path / "record", record=True) + learning.parity_rows(tmp_path / "paper")
-    styles = {(r["dir"].parents[2].name, r["task"]): learning.line_style(r) for r in rows if r["evals"]}
-    assert styles == {("record", "cup-catch"): "--", ("paper", "cup-catch"): "-"}
+def test_report_takes_the_record_panels_folders_in_order(learning, monkeypatch):
+    import sys
+
+    got = []
+    monkeypatch.setattr(learning, "parity_report", got.append)
+    monkeypatch.setattr(sys, "argv", ["learning.py", "report", "--parity"])
+    learning.main()
+    assert (got[0].out, got[0].record_outs) == (learning.PARITY_OUT, [p.out for p in learning.RECORD_PANELS])
+    monkeypatch.setattr(sys, "argv", ["learning.py", "report", "--parity", "--record-outs", "x", "y"])
+    learning.main()
+    assert got[1].record_outs == ["x", "y"]
+
+
+def test_each_panel_is_drawn_in_its_own_style(learning, tmp_path):
+    second, first = learning.RECORD_PANELS
+    assert learning.line_style({"model_size": 1, "seed": 1}) == "-"  # the default panel
+    assert learning.line_style({"model_size": 1, "seed": 1, "panel": first}) == "--"
+    assert learning.line_style({"model_size": 1, "seed": 1, "panel": second}) == "-."
+    assert learning.run_label({"model_size": 5, "seed": 1, "panel": first}).startswith(
+        "entropy=reference, q_dropout=reference")
+    assert learning.run_label({"model_size": 5, "seed": 1, "panel": second}).startswith(
+        "entropy=paper, q_dropout=reference")
+    assert learning.run_label({"model_size": 5, "seed": 1}).startswith("entropy=paper, q_dropout=paper")
+    for name in ("first", "second", "paper"):
+        _write(tmp_path / name / "cup-catch" / "1" / "1" / "eval.csv", HEADER + "0,0,30,0,10,3\n")
+    rows = (learning.parity_rows(tmp_path / "first", first) + learning.parity_rows(tmp_path / "second", second)
+            + learning.parity_rows(tmp_path / "paper"))
+    styles = {(r["dir"].parents[2].name, r["task"]): (learning.line_style(r), learning.run_marker(r))
+              for r in rows if r["evals"]}
+    assert styles == {("first", "cup-catch"): ("--", "^"), ("second", "cup-catch"): ("-.", "s"),
+                      ("paper", "cup-catch"): ("-", "o")}
+    assert {r["record"] for r in rows if r["panel"] is not learning.DEFAULT_PANEL} == {True}
     pytest.importorskip("matplotlib")
     drawn = [r for r in rows if r["evals"]]
     assert learning._plot_parity("cup-catch", "state", drawn, tmp_path / "c.png")

@@ -257,9 +257,13 @@ class Config:
     @classmethod
     def from_saved(cls, saved: dict[str, Any]) -> Config:
         """The configuration recorded by a run (its config.json, or a checkpoint's ``config``): keys of other
-        versions that this one does not have are left out."""
+        versions that this one does not have are left out, and a key recorded before it existed takes the value
+        runs then trained with (:func:`_former_default`), so that evaluating or exporting an older run's
+        checkpoint plans as it did."""
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in saved.items() if k in known})
+        former = {k: _former_default(k, saved) for k in known - saved.keys()}
+        return cls(**{k: v for k, v in saved.items() if k in known},
+                   **{k: v for k, v in former.items() if v is not None})
 
 
 CHOICES: dict[str, tuple[Any, ...]] = {
