@@ -94,6 +94,36 @@ def test_evaluate_command(trained, capsys):
 
 
 @pytest.mark.slow
+def test_evaluate_takes_the_fast_path_of_this_machine_not_the_recorded_one(trained, tmp_path, monkeypatch, capsys):
+    """A run records its fast path resolved for its machine (dtype=bfloat16 where the CPU has bf16 instructions);
+    evaluating its checkpoint elsewhere resolves device, compile, dtype and fused kernels again (auto), unless the
+    command line gives them, while the learning settings still come from the record."""
+    from tdmpc2 import agent as agent_mod
+
+    _, work, _, _ = trained
+    ckpt = torch.load(work / "models" / "final.pt", map_location="cpu", weights_only=False)
+    ckpt["config"].update(dtype="bfloat16", compile=True, fused_kernels=True)
+    moved = tmp_path / "from-another-machine.pt"
+    torch.save(ckpt, moved)
+    seen = []
+    real_init = agent_mod.TDMPC2.__init__
+
+    def init(self, cfg, spec, device=None):
+        seen.append(cfg)
+        real_init(self, cfg, spec, device)
+
+    monkeypatch.setattr(agent_mod.TDMPC2, "__init__", init)
+    assert main(["evaluate", f"checkpoint={moved}", "eval_episodes=1", "compile=false"]) == 0
+    assert main(["evaluate", f"checkpoint={moved}", "eval_episodes=1", "compile=false", "dtype=float32"]) == 0
+    capsys.readouterr()
+    first, second = seen
+    assert (first.dtype, first.fused_kernels, first.device, first.compile) == ("auto", None, "auto", False)
+    assert second.dtype == "float32"
+    assert (first.task, first.mlp_dim, first.entropy) == (ckpt["config"]["task"], ckpt["config"]["mlp_dim"],
+                                                         ckpt["config"]["entropy"])
+
+
+@pytest.mark.slow
 def test_evaluation_reports_the_spread_of_its_episodes(trained):
     """An evaluation's min and max are those of its episodes' returns (eval.csv's episode_reward_min/_max tell
     one fallen episode from a fallen policy)."""

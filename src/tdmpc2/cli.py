@@ -15,7 +15,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from .config import Config, ConfigError, _closest, given_keys, parse_overrides
+from .config import FAST_KEYS, Config, ConfigError, _closest, given_keys, parse_overrides
 
 USAGE = __doc__
 
@@ -84,8 +84,9 @@ def _evaluate(args: list[str]) -> int:
     ckpt = ckpt_io.load_file(cli.checkpoint)
     given = {a.split("=", 1)[0].removeprefix("--") for a in args}
     if "config" in ckpt:
+        # The fast-path keys follow this machine (FAST_KEYS), the rest the checkpoint's record unless given.
         cfg = parse_overrides([], base=Config.from_saved(ckpt["config"]),
-                              **{k: getattr(cli, k) for k in given if k != "model_size"},
+                              **{k: getattr(cli, k) for k in given | set(FAST_KEYS) if k != "model_size"},
                               **({"model_size": cli.model_size} if "model_size" in given else {}))
     else:  # official checkpoint: the command line says what it is (task, model_size, ...)
         cfg = cli

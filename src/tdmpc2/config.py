@@ -624,6 +624,12 @@ def planning_iterations(cfg: Config, action_dim: int) -> int:
     return cfg.iterations + 2 * int(action_dim >= 20)
 
 
+# Keys that choose how this machine computes (device, compile, dtype, fused kernels): a run records them resolved
+# for the machine it ran on (dtype=bfloat16 on a CPU with bf16 instructions), so a checkpoint evaluated or exported
+# elsewhere takes them from the command line (default auto), never from its record.
+FAST_KEYS: tuple[str, ...] = tuple(key for key, (group, *_) in KEY_HELP.items() if group == _FAST)
+
+
 # Keys that define what a run learns (its task and environment, model, planning and optimization): a resumed run
 # keeps its own recorded values of these unless the command line gives them again (with_run_settings), so that a
 # default changed by a later version cannot change a run in the middle. Not among them: steps (a run may be

@@ -1031,7 +1031,8 @@ def export_rollouts(ex: _Exporter, ckpt_path: Path, episodes: int, seed: int, ex
         raise DatasetError(f"checkpoints: {ckpt_path} records no configuration (an official checkpoint): export "
                            "takes checkpoints written by tdmpc2 train")
     task = _single_task(str(ckpt_path), saved)
-    cfg = parse_overrides([], base=Config.from_saved(saved), device=device,
+    # dtype and fused kernels follow this machine (config.FAST_KEYS: recorded resolved for the machine that trained)
+    cfg = parse_overrides([], base=Config.from_saved(saved), device=device, dtype="auto", fused_kernels=None,
                           compile=False, progress=False, seed=seed)
     set_seed(seed)
     env, spec = make_env(cfg, seed=seed)
