@@ -942,6 +942,7 @@ with planning against 961 with the prior's mean alone. Planner-only changes on t
 | the prior's 24 proposals from its mean instead of samples | 0, 0, 0 |
 | the prior's std capped at 1 (log_std <= 0) | 0, 0, 690 |
 | the min of the two Q-functions instead of their mean | 0, 0, 0 |
+| Q dropout in planning too (`q_dropout=paper`, today's default; float32 fast path) | 0, 0, 813 |
 | horizon 1 | 903, 588, 0 |
 | **1 MPPI iteration** | **842, 835, 846** |
 | no planning: the prior's samples (with its exploration noise) | 960, 969, 412 |
@@ -950,7 +951,8 @@ Over all ten episodes, one iteration gives 933.5 (840 to 979; the default 670.5,
 the planner optimizes against the model, the better it does: with 6 iterations it converges on action sequences
 whose predicted return beats the prior's but that keep the arm hovering, an error of the 1M world model that the
 optimization finds (the planner follows the reference implementation step by step; bf16 is ruled out above, and
-neither the prior's proposals nor a more pessimistic Q change it). The paper's 6 iterations stay the default;
+neither the prior's proposals nor a more pessimistic Q change it; the paper-era code's dropout masks in planning
+rescue one of the three). The paper's 6 iterations stay the default;
 `iterations=1` here is a diagnosis, not a fix. The 1M model has 2 Q-functions and a smaller dynamics model than the
 5M model of the published curves. Seed 2 of the same 1M model reached 954.2 at 100k frames, so the task passes
 by the two-seed rule (mean 814 against the pass line 774); the 5M run on this task stays a diagnostic, after the ten.
@@ -959,6 +961,10 @@ by the two-seed rule (mean 814 against the pass line 774); the 5M run on this ta
 python benchmarks/diagnose.py benchmarks/results/parity/reacher-easy/1/1 --planning 339331735 --every 50
 tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=10 \\
     seed=339331735 iterations=1   # 1 MPPI iteration: 933.5 (840 to 979)
+for s in 339331735 339331742 339331743; do   # Q dropout in planning: 0, 0, 813
+    tdmpc2 evaluate checkpoint=benchmarks/results/parity/reacher-easy/1/1/models/final.pt eval_episodes=1 \\
+        seed=$s q_dropout=paper
+done
 ```
 
 **finger-spin, seed 1 (874 at 100k frames, a pass): one initial state in ten where planning never starts.** Its
