@@ -15,4 +15,6 @@ fi
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 ruff check src tests benchmarks
 mypy  # src/tdmpc2; configuration in pyproject.toml [tool.mypy]
-python -m pytest -q "$@"
+# Two test processes (TEST_WORKERS), each file's tests in one of them (module fixtures are built once): much of
+# the suite is compilation, simulation and subprocesses that use one core each.
+python -m pytest -q -n "${TEST_WORKERS:-2}" --dist loadfile "$@"
