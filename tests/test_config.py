@@ -136,6 +136,24 @@ def test_keep_run_settings_takes_only_run_defining_keys_not_given():
     assert set(RUN_KEYS) <= {f.name for f in __import__("dataclasses").fields(Config)}
 
 
+def test_changed_keys_are_what_a_python_caller_set():
+    """``train(cfg)`` without ``given`` (the Python API) treats the run-defining keys whose values differ from the
+    defaults for the task and model size as given: a resumed run keeps its record for the others."""
+    from tdmpc2.config import changed_keys, with_run_settings
+
+    plain = parse_overrides(["task=cartpole-swingup"])
+    assert changed_keys(plain) == {"task"}
+    cfg = parse_overrides(["task=cartpole-swingup", "model_size=5", "horizon=5", "steps=9", "compile=false"])
+    assert changed_keys(cfg) == {"task", "model_size", "horizon", "enc_dim", "mlp_dim", "latent_dim",
+                                 "num_enc_layers", "num_q"}
+    assert changed_keys(parse_overrides(["task=mt30"])) == {"task"}  # the task set's batch size is its default
+    saved = parse_overrides(["task=cartpole-swingup", "model_size=1", "entropy=reference"]).to_dict()
+    kept, _ = with_run_settings(cfg, saved, changed_keys(cfg))
+    assert (kept.entropy, kept.horizon, kept.model_size, kept.latent_dim) == ("reference", 5, 5, 512)
+    kept, _ = with_run_settings(plain, saved, changed_keys(plain))
+    assert (kept.entropy, kept.model_size, kept.latent_dim) == ("reference", 1, 128)
+
+
 def test_keep_run_settings_edge_cases():
     """The mt30 exception to the 19M preset holds for a task set taken from the record; model_size=none sets no
     preset (the record's architecture is kept); a pixel run recorded before `render` existed keeps the fast

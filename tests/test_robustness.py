@@ -502,7 +502,8 @@ def test_resume_refuses_architecture_changes_and_logs_other_changes(tmp_path, ca
 def test_a_resumed_run_keeps_its_own_learning_settings_unless_the_command_gives_them(tmp_path, capsys):
     """A run started with entropy=reference (the former default) and resumed by a command that does not name
     ``entropy`` keeps its own term (said on stderr), so a changed default cannot switch a run in the middle; a
-    command that gives the key again wins. Each resume trains on (updates ran, weights changed)."""
+    command that gives the key again wins; ``train(cfg)`` from Python without ``given`` keeps the record too. Each
+    resume trains on (updates ran, weights changed)."""
     from tdmpc2.config import given_keys
     from tdmpc2.train import train
 
@@ -525,6 +526,11 @@ def test_a_resumed_run_keeps_its_own_learning_settings_unless_the_command_gives_
     given = train(parse_overrides(again), given=given_keys(again))
     assert given.agent.cfg.entropy == "squashed" and given.num_updates > kept.num_updates
     assert "resuming with the run's own settings" not in capsys.readouterr().err
+
+    # from Python without `given`: the keys left at their defaults are not given, so the record's term is kept
+    python_api = train(parse_overrides([*args[:-2], "steps=240", f"work_dir={tmp_path}", "resume=true"]))
+    assert python_api.agent.cfg.entropy == "squashed" and python_api.num_updates > given.num_updates
+    assert "entropy=squashed" in capsys.readouterr().err
 
 
 # -- compiled default path --------------------------------------------------------------------------------------

@@ -662,6 +662,17 @@ def given_keys(args: list[str] | tuple[str, ...]) -> set[str]:
     return keys
 
 
+def changed_keys(cfg: Config) -> set[str]:
+    """The :data:`RUN_KEYS` keys whose values in ``cfg`` differ from what :func:`parse_overrides` gives for its task
+    and model size alone: the keys a Python caller evidently set, for :func:`tdmpc2.train.train` without ``given``.
+    A key set to its default value cannot be told from one left alone, so it counts as not given."""
+    plain = parse_overrides([], task=cfg.task, model_size=cfg.model_size, finetune_set=cfg.finetune_set)
+    keys = {key for key in RUN_KEYS if getattr(cfg, key) != getattr(plain, key)} | {"task"}
+    if cfg.model_size != Config.model_size:  # a preset chosen: it and its architecture keys are given
+        keys |= {"model_size", *MODEL_SIZES.get(cfg.model_size, {})}
+    return keys
+
+
 def with_run_settings(cfg: Config, saved: dict[str, Any], given: set[str]) -> tuple[Config, list[str]]:
     """``cfg`` with a run's own recorded values (``saved``: its config.json or checkpoint config) of every
     :data:`RUN_KEYS` key that the command line did not give (``given``, :func:`given_keys`); and ``key=value`` for

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from . import distributed
-from .config import Config, with_run_settings
+from .config import Config, changed_keys, with_run_settings
 from .runs import TrainResult
 from .stop import StopRequest
 from .trainer import OnlineTrainer
@@ -58,10 +58,11 @@ def train(cfg: Config, stop: StopRequest | None = None, given: set[str] | None =
     already stop at a safe point while the trainer is being built (envs, a resumed checkpoint, the dataset).
     Started by ``torchrun --nproc_per_node=N``, the run is data-parallel over the N processes
     (:mod:`tdmpc2.distributed`). ``given``: the keys the command line set (``config.given_keys``); a resumed run
-    keeps its own recorded learning settings for the others (:func:`keep_run_settings`). None: ``cfg`` is used
-    as it is."""
-    if given is not None:
-        cfg = keep_run_settings(cfg, given)
+    keeps its own recorded learning settings for the others (:func:`keep_run_settings`). None: the keys whose
+    values differ from the defaults for ``cfg``'s task and model size (:func:`tdmpc2.config.changed_keys`), so a
+    run resumed from Python keeps its recorded settings too; a key set to its default value there counts as not
+    given (pass ``given`` to say otherwise)."""
+    cfg = keep_run_settings(cfg, changed_keys(cfg) if given is None else given)
     stop = stop if stop is not None else StopRequest()
     with stop.handle_signals():
         # Under torchrun (WORLD_SIZE > 1): join the data-parallel run (tdmpc2.distributed); a stop is then agreed
