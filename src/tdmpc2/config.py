@@ -669,7 +669,7 @@ def changed_keys(cfg: Config) -> set[str]:
     plain = parse_overrides([], task=cfg.task, model_size=cfg.model_size, finetune_set=cfg.finetune_set)
     keys = {key for key in RUN_KEYS if getattr(cfg, key) != getattr(plain, key)} | {"task"}
     if cfg.model_size != Config.model_size:  # a preset chosen: it and its architecture keys are given
-        keys |= {"model_size", *MODEL_SIZES.get(cfg.model_size, {})}
+        keys |= {"model_size", *(MODEL_SIZES.get(cfg.model_size, {}) if cfg.model_size is not None else {})}
     return keys
 
 
