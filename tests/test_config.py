@@ -147,6 +147,8 @@ def test_changed_keys_are_what_a_python_caller_set():
     assert changed_keys(cfg) == {"task", "model_size", "horizon", "enc_dim", "mlp_dim", "latent_dim",
                                  "num_enc_layers", "num_q"}
     assert changed_keys(parse_overrides(["task=mt30"])) == {"task"}  # the task set's batch size is its default
+    assert changed_keys(parse_overrides(["task=walker-run", "finetune_set=mt30", "model_size=19"])) \
+        >= {"finetune_set", "model_size", "latent_dim"}
     saved = parse_overrides(["task=cartpole-swingup", "model_size=1", "entropy=reference"]).to_dict()
     kept, _ = with_run_settings(cfg, saved, changed_keys(cfg))
     assert (kept.entropy, kept.horizon, kept.model_size, kept.latent_dim) == ("reference", 5, 5, 512)
