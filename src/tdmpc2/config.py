@@ -670,8 +670,8 @@ def changed_keys(cfg: Config) -> set[str]:
     keys = {key for key in RUN_KEYS if getattr(cfg, key) != getattr(plain, key)} | {"task"}
     if cfg.finetune_set != Config.finetune_set:  # set, it shaped `plain` too (its task embedding, the mt30 preset)
         keys.add("finetune_set")
-    if cfg.model_size != Config.model_size:  # a preset chosen: it and its architecture keys are given
-        keys |= {"model_size", *(MODEL_SIZES.get(cfg.model_size, {}) if cfg.model_size is not None else {})}
+    if cfg.model_size is not None:  # a preset chosen (the default is none): it and its architecture keys are given
+        keys |= {"model_size", *MODEL_SIZES.get(cfg.model_size, {})}
     return keys
 
 

@@ -62,7 +62,8 @@ def train(cfg: Config, stop: StopRequest | None = None, given: set[str] | None =
     values differ from the defaults for ``cfg``'s task and model size (:func:`tdmpc2.config.changed_keys`), so a
     run resumed from Python keeps its recorded settings too; a key set to its default value there counts as not
     given (pass ``given`` to say otherwise)."""
-    cfg = keep_run_settings(cfg, changed_keys(cfg) if given is None else given)
+    if cfg.resume:  # only a resumed run has recorded settings to keep
+        cfg = keep_run_settings(cfg, changed_keys(cfg) if given is None else given)
     stop = stop if stop is not None else StopRequest()
     with stop.handle_signals():
         # Under torchrun (WORLD_SIZE > 1): join the data-parallel run (tdmpc2.distributed); a stop is then agreed
