@@ -1,5 +1,6 @@
 """Flushing denormals (``torch.set_flush_denormal``) against keeping them: ms per planning call and per update of a
-trained run's checkpoint, on its own replay observations, alternating the two settings in one process.
+trained state run's checkpoint (its task and model size), on its own replay observations, alternating the two
+settings in one process.
 
     OMP_NUM_THREADS=1 python benchmarks/denormals.py benchmarks/results/parity-paper-era/mw-drawer-open/1/1 8
 """
@@ -20,8 +21,11 @@ from tdmpc2.envs import make_env
 
 
 def main(run: str, repeats: int) -> None:
-    task = json.load(open(f"{run}/config.json"))["task"]
-    cfg = parse_overrides([f"task={task}", "model_size=1"])
+    saved = json.load(open(f"{run}/config.json"))
+    if saved.get("obs", "state") != "state":
+        raise SystemExit(f"{run}: a state run is needed (its buffer's obs.bin is read as float32 rows)")
+    # The run's task and model size; numerics stay the defaults (the measured fast path), not the run's.
+    cfg = parse_overrides([f"task={saved['task']}", f"model_size={saved['model_size']}"])
     _, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
     agent.load_state_dict(torch.load(f"{run}/models/checkpoint.pt", map_location="cpu", weights_only=False)["agent"])
