@@ -1,5 +1,5 @@
 """Flushing denormals (``torch.set_flush_denormal``) against keeping them: ms per planning call and per update of a
-trained state run's checkpoint (its task and model size), on its own replay observations, alternating the two
+trained state run's checkpoint (its task, model size and settings), on its own replay observations, alternating the two
 settings in one process.
 
     OMP_NUM_THREADS=1 python benchmarks/denormals.py benchmarks/results/parity-paper-era/mw-drawer-open/1/1 8
@@ -7,32 +7,30 @@ settings in one process.
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from tdmpc2.agent import TDMPC2, Batch
-from tdmpc2.config import parse_overrides
-from tdmpc2.envs import make_env
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from diagnose import load_agent, stored  # one way of loading a run, shared with diagnose.py
+
+from tdmpc2.agent import Batch
 
 
 def main(run: str, repeats: int) -> None:
-    saved = json.load(open(f"{run}/config.json"))
-    if saved.get("obs", "state") != "state":
-        raise SystemExit(f"{run}: a state run is needed (its buffer's obs.bin is read as float32 rows)")
-    # The run's task and model size; numerics stay the defaults (the measured fast path), not the run's.
-    cfg = parse_overrides([f"task={saved['task']}", f"model_size={saved['model_size']}"])
-    _, spec = make_env(cfg)
-    agent = TDMPC2(cfg, spec)
-    agent.load_state_dict(torch.load(f"{run}/models/checkpoint.pt", map_location="cpu", weights_only=False)["agent"])
-    dim = spec.obs_shape[0]
-    raw = np.fromfile(f"{run}/buffer/obs.bin", dtype=np.float32)
-    n = raw.size // dim
-    obs = torch.from_numpy(raw[: n * dim].reshape(n, dim))
+    # The run's model (its task, model size and settings) on the fast path this machine resolves to (the measured
+    # default), not the numerics it was trained with.
+    agent, cfg = load_agent(Path(run), None, numerics="default")
+    fields, episodes, frames = stored(Path(run))
+    if frames != 1:
+        raise SystemExit(f"{run}: a state run is needed (pixel rows are frame stacks rebuilt per episode)")
+    end = max(first + rows for _, first, rows in episodes)  # the rows written (the files may be preallocated)
+    obs = torch.from_numpy(np.array(fields["obs"][:end], dtype=np.float32))
+    n, action_dim = obs.shape[0], agent.spec.action_dim
     H, B = cfg.horizon, cfg.batch_size
     gen = torch.Generator().manual_seed(0)
 
@@ -41,7 +39,7 @@ def main(run: str, repeats: int) -> None:
 
     def update() -> None:
         idx = torch.randint(0, n - H - 1, (1, B), generator=gen) + torch.arange(H + 1).view(H + 1, 1)
-        batch = Batch(obs=obs[idx], action=torch.rand(H, B, spec.action_dim) * 2 - 1,
+        batch = Batch(obs=obs[idx], action=torch.rand(H, B, action_dim) * 2 - 1,
                       reward=torch.rand(H, B, 1), terminated=torch.zeros(H, B, 1), task=None)
         agent.update(batch)["total_loss"].item()
 

@@ -54,8 +54,13 @@ sys.path.insert(0, str(ROOT / "src"))
 COLUMNS = ("episode", "steps", "return", "reward_err", "q", "target", "q_last")
 
 
-def load_agent(run: Path, checkpoint: Path | None):
-    """(agent, config) of a run's checkpoint on the float32 eager path."""
+def load_agent(run: Path, checkpoint: Path | None, numerics: str = "eager"):
+    """(agent, config) of a run's checkpoint (its model and Q scale; the optimizers start afresh).
+
+    ``numerics``: ``"eager"`` (float32, no compile, no fused kernels: the reference's numerics, which the
+    diagnostics here use so that what they see is the model and not the fast path) or ``"default"`` (the fast path
+    this machine resolves to, as a fresh run here would train: for timing a trained model, as denormals.py does).
+    """
     from tdmpc2 import checkpoint as ckpt_io
     from tdmpc2.agent import TDMPC2
     from tdmpc2.config import Config
@@ -66,8 +71,13 @@ def load_agent(run: Path, checkpoint: Path | None):
     if path is None:
         raise SystemExit(f"{run} has no models/checkpoint.pt or models/final.pt")
     ckpt = ckpt_io.load_file(path)
-    cfg = Config.from_saved(ckpt["config"]).replace(compile=False, fused_kernels=False, dtype="float32",
-                                                    device="cpu")
+    if numerics == "eager":
+        cfg = Config.from_saved(ckpt["config"]).replace(compile=False, fused_kernels=False, dtype="float32",
+                                                        device="cpu")
+    elif numerics == "default":
+        cfg = Config.from_saved(ckpt["config"]).replace(compile=None, fused_kernels=None, dtype="auto", device="cpu")
+    else:
+        raise ValueError(f"numerics={numerics!r}: 'eager' or 'default'")
     _, spec = make_env(cfg)
     agent = TDMPC2(cfg, spec)
     agent.model.load_state_dict(ckpt["agent"]["model"])

@@ -436,6 +436,30 @@ def test_offline_updates_on_the_exported_dataset_change_the_weights(exported, tm
 
 
 
+def test_diagnose_load_agent_numerics(online_run):
+    """benchmarks/diagnose.py load_agent, shared with denormals.py: the same trained weights on the float32 eager
+    path (the diagnostics) or on the fast path this machine resolves to (timings of a trained model); any other
+    numerics is refused."""
+    import importlib.util
+
+    from tdmpc2.agent import resolve_fast_path
+
+    spec = importlib.util.spec_from_file_location("diagnose", Path(__file__).parents[1] / "benchmarks" / "diagnose.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    eager, eager_cfg = diag.load_agent(online_run, None)
+    fast, fast_cfg = diag.load_agent(online_run, None, numerics="default")
+    assert (eager.cfg.compile, eager.cfg.dtype, eager.cfg.fused_kernels) == (False, "float32", False)
+    resolved = resolve_fast_path(fast_cfg)
+    assert (fast.cfg.compile, fast.cfg.dtype, fast.cfg.fused_kernels) == (
+        resolved.compile, resolved.dtype, resolved.fused_kernels) and fast.cfg.compile
+    assert eager_cfg.task == fast_cfg.task == "cartpole-swingup"
+    a, b = eager.model.state_dict(), fast.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="numerics"):
+        diag.load_agent(online_run, None, numerics="bf16")
+
+
 def test_diagnose_planning_compares_plans_on_branches_that_leave_the_episode_alone(online_run):
     """benchmarks/diagnose.py --planning: at every comparison step the planner's plan and the prior's sequence get
     the model's value and a real return from a copy of the state; the episode itself (its return with planning)
