@@ -1045,9 +1045,11 @@ The `entropy=reference` run stays at 0.00 at every later point, 0.00 over 10 epi
 mw-drawer-open seed 1 (`{second_out}/mw-drawer-open/1/1`) continued it from its checkpoint at 30k frames, and its
 table row and curve show it from there ([the second panel](#{second_anchor})). The default panel runs the same seed
 afresh with both of the paper-era code's behaviours, `entropy=paper` and `q_dropout=paper`
-(`{out}/mw-drawer-open/1/1`). The commands of the three (the first starts or continues the default panel's run;
-the second continues the second panel's run where it stopped; the third is the first panel's run, complete, so the
-runner skips it: with another `--out` it trains afresh with the same settings):
+(`{out}/mw-drawer-open/1/1`), and it learns the task: evaluation success 0.33 at 10k frames, 1.00 at every point
+from 70k frames on, and 1.00 over the 10 episodes at 100k frames, as the published seeds. The commands of the three
+(the first starts or continues the default panel's run; the second continues the second panel's run where it
+stopped; the third is the first panel's run, complete, so the runner skips it: with another `--out` it trains
+afresh with the same settings):
 
 ```bash
 python benchmarks/learning.py parity mw-drawer-open --seeds 1       # the defaults: entropy=paper q_dropout=paper
