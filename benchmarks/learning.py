@@ -993,18 +993,18 @@ tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-spin/1/1/models/fina
     seed=339331735   # default planning: 876.1 (the third episode 0); mpc=false: 923.3; iterations=1: 743.9
 ```
 
-**finger-turn-easy, seed 1 (390.7 at 100k frames in the first panel, short of 434; 540.0 in the default panel, a pass): each episode is all or nothing.** An episode either
-turns the spinner's tip into the target and holds it there (about 1000) or never does (about 0): the 100k-frame
-evaluation's episodes range from 0 to 1000, and of the last 60 training episodes (from 43k frames on) 27 are above
-900 and 26 below 100 (mean 497). The published seeds' 482 to 496 are the same one-in-two. Ten such episodes give a
-mean whose standard deviation is about 158 at a success rate of one half, so the pass line (0.9 x 482 = 434) is a
-third of a standard deviation below the published mean, and the ten initial states drawn decide much of it: on the
-ten of the 100k-frame evaluation the finished model's policy prior alone scores 290.1 (3 of 10), on 50 other initial
-states 477.0, so these ten were harder than most, and planning did better than the prior on them (390.7). The first
-panel has no seed 2. The default panel (`entropy=paper`, `q_dropout=paper`) trained the same seed again
-(`{out}/finger-turn-easy/1/1`) and passes: 540.0 over the 10 episodes at 100k frames (episodes from 0 to 1000),
-above the published seeds' 482 to 496; its 3-episode points swing from 324 to 989 between 60k and 90k frames, as
-all-or-nothing episodes make them.
+**finger-turn-easy, seed 1 (390.7 at 100k frames in the first panel, short of 434; 540.0 in the default panel, a
+pass): each episode is all or nothing.** An episode either turns the spinner's tip into the target and holds it
+there (about 1000) or never does (about 0): the 100k-frame evaluation's episodes range from 0 to 1000, and of the
+last 60 training episodes (from 43k frames on) 27 are above 900 and 26 below 100 (mean 497). The published seeds'
+482 to 496 are the same one-in-two. Ten such episodes give a mean whose standard deviation is about 158 at a success
+rate of one half, so the pass line (0.9 x 482 = 434) is a third of a standard deviation below the published mean,
+and the ten initial states drawn decide much of it: on the ten of the 100k-frame evaluation the finished model's
+policy prior alone scores 290.1 (3 of 10), on 50 other initial states 477.0, so these ten were harder than most, and
+planning did better than the prior on them (390.7). The first panel has no seed 2. The default panel
+(`entropy=paper`, `q_dropout=paper`) trained the same seed again (`{out}/finger-turn-easy/1/1`) and passes: 540.0
+over the 10 episodes at 100k frames (episodes from 0 to 1000), above the published seeds' 482 to 496; its 3-episode
+points swing from 324 to 989 between 60k and 90k frames, as all-or-nothing episodes make them.
 
 ```bash
 tdmpc2 evaluate checkpoint=benchmarks/results/parity/finger-turn-easy/1/1/models/final.pt eval_episodes=10 \\
